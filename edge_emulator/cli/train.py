@@ -1,0 +1,102 @@
+"""`edge-emu train`, `edge-emu eval`, `edge-emu demo`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ._app import app, console, friendly, print_table, setup_logging
+
+DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image> (PACS, Office-31, VLCS, Office-Home); default: the built-in dataset"
+
+
+@app.command()
+@friendly
+def train(
+    data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP),
+    source: Optional[str] = typer.Option(None, "--source", help="Labeled source domain (default: render / photo / the first)"),
+    out: Path = typer.Option(Path("runs/source"), "--out", help="Checkpoint directory"),
+    backbone: str = typer.Option("resnet50", help="E_SRE: resnet50 (paper), resnet18, resnet34, mobilenet_v2"),
+    weights: str = typer.Option("none", help="imagenet | none | PATH to a state dict"),
+    cr: float = typer.Option(0.1, help="Compression rate a_out / a_in, in (0, 1]"),
+    snr: str = typer.Option("5", help="Link SNR in dB: one value, or one per device (comma-separated)"),
+    channel: str = typer.Option("analog", help="analog (AWGN) or digital (q_b-bit ADC + QPSK)"),
+    bits: int = typer.Option(2, "--bits", "--qb", help="q_b, quantiser bits of the digital link"),
+    modulation: str = typer.Option("qpsk", help="Digital modulation: qpsk, 16qam, 64qam, ..."),
+    devices: int = typer.Option(4, "--devices", help="K, number of devices / views"),
+    epochs: int = typer.Option(100, help="E"),
+    batch_size: int = typer.Option(16, help="Batch size"),
+    seed: int = typer.Option(0, help="Seed (splits, init, noise)"),
+    device: str = typer.Option("cpu", "--torch-device", help="cpu or cuda"),
+    finetune_backbone: bool = typer.Option(False, "--finetune-backbone", help="Train E_SRE end to end (GPU job)"),
+    max_per_class: Optional[int] = typer.Option(None, help="Use only the first N images of each class (quick runs)"),
+    cache_dir: Optional[Path] = typer.Option(None, help="Feature cache directory (default ~/.cache/edge_emulator/features)"),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Train the system on a labeled source domain; report accuracy on every other domain."""
+    from ..config import TrainConfig, parse_snr
+    from ..training.run import run_train
+
+    setup_logging(verbose)
+    m = run_train(data=data, source=source, out=out, backbone=backbone, weights=weights, cr=cr,
+                  snr_db=parse_snr(snr, devices), channel=channel, bits=bits, num_devices=devices,
+                  train_cfg=TrainConfig(epochs=epochs, batch_size=batch_size, seed=seed, device=device,
+                                        finetune_backbone=finetune_backbone),
+                  max_per_class=max_per_class, cache_dir=cache_dir, modulation=modulation)
+    rows = [{"domain": m["source"] + " (source, held out)", "accuracy": m["source_accuracy"]}]
+    rows += [{"domain": d, "accuracy": a} for d, a in m["target_accuracy"].items()]
+    print_table(f"{backbone} CR {cr} {channel} SNR {snr} dB", rows)
+    console.print(f"features {m['feature_seconds']:.1f} s (extraction {m['extract_seconds']:.1f} s), "
+                  f"training {m['train_seconds']:.1f} s; checkpoint and metrics.json in {out}")
+
+
+@app.command("eval")
+@friendly
+def eval_cmd(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="Checkpoint directory from `train` or `adapt`"),
+    data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP),
+    domain: str = typer.Option(..., "--domain", help="Domain to evaluate on"),
+    snr: Optional[str] = typer.Option(None, help="Evaluate at this SNR (dB; one or per device) instead of the trained one"),
+    channel: Optional[str] = typer.Option(None, help="Override the link: analog or digital"),
+    bits: Optional[int] = typer.Option(None, "--bits", "--qb", help="Override q_b"),
+    out: Optional[Path] = typer.Option(None, "--out", help="Where to write eval.json and the confusion matrix PNG (default: the checkpoint)"),
+    max_per_class: Optional[int] = typer.Option(None, help="Use only the first N images of each class"),
+    cache_dir: Optional[Path] = typer.Option(None, help="Feature cache directory"),
+    seed: int = typer.Option(0, help="Seed of the channel noise"),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Accuracy of a checkpoint on one domain, and its confusion matrix."""
+    from ..evaluate import run_eval
+
+    setup_logging(verbose)
+    r = run_eval(checkpoint=checkpoint, data=data, domain=domain, snr=snr, channel=channel, bits=bits, out=out,
+                 max_per_class=max_per_class, cache_dir=cache_dir, seed=seed)
+    print_table(f"eval {domain}", [{"domain": domain, "snr_db": ",".join(f"{s:g}" for s in r["snr_db"]),
+                                    "channel": r["channel"], "accuracy": r["accuracy"], "n": r["n"]}])
+    console.print(f"confusion matrix: {r['confusion_png']}")
+
+
+@app.command()
+@friendly
+def demo(
+    out: Path = typer.Option(Path("runs/demo"), "--out", help="Where the demo writes its results"),
+    duration: float = typer.Option(150.0, help="Seconds of live streaming (emulator demo)"),
+) -> None:
+    """The main job on the built-in data (what `make demo` runs)."""
+    try:
+        from .emulator import run_demo  # the live emulator, once it exists
+    except ImportError:
+        run_demo = None
+    if run_demo is not None:
+        run_demo(out=out, duration=duration)
+        return
+    from ..config import TrainConfig
+    from ..training.run import run_train
+
+    m = run_train(data=None, source=None, out=out / "source", backbone="resnet18", weights="none",
+                  train_cfg=TrainConfig(epochs=30))
+    rows = [{"domain": m["source"] + " (source)", "accuracy": m["source_accuracy"]}]
+    rows += [{"domain": d, "accuracy": a} for d, a in m["target_accuracy"].items()]
+    print_table("built-in data, resnet18 (random init), CR 0.1, AWGN 5 dB", rows)

@@ -1,0 +1,104 @@
+"""EdgeInferenceSystem: K devices (E_SRE + E_CCE + link) and the edge server (D), eqs. 1-4.
+
+The two sides can run separately, as the emulator's processes do:
+
+- device side, device k: ``device_encode(k, view)`` = E_CCE^k(E_SRE(view)) (the channel input
+  z^k), then ``device_link(k)(z)`` is that device's own link (AWGN or digital modem);
+- server side: ``server_decode(z_hat)`` concatenates the K received features in device order and
+  applies D.
+
+``forward`` composes exactly these pieces, so the same weights give the same prediction either
+way. The backbone (theta_SRE) is shared by all devices; each device has its own compressor.
+The extractor is optional: with a frozen backbone the CPU path works from cached features
+(``forward_features``).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from ..channels import build_channel
+from ..config import SystemConfig
+from .compressor import DeviceCompressors
+from .decoder import Decoder
+from .extractor import FEATURE_DIMS, build_extractor, preprocess
+
+
+def make_channel(cfg: SystemConfig, snr_db: Sequence[float] | None = None) -> nn.Module:
+    snr = list(cfg.snr_db if snr_db is None else snr_db)
+    return build_channel(cfg.channel, snr, len(snr), bits=cfg.bits, modulation=cfg.modulation, mapping=cfg.mapping, r=cfg.rsin_r)
+
+
+class EdgeInferenceSystem(nn.Module):
+    def __init__(self, cfg: SystemConfig, extractor: nn.Module | None = None) -> None:
+        super().__init__()
+        if not cfg.feature_dim:
+            cfg.feature_dim = FEATURE_DIMS[cfg.backbone]
+        self.cfg = cfg
+        self.extractor = extractor
+        bounded = cfg.channel == "digital"
+        self.compressors = DeviceCompressors(cfg.num_devices, cfg.feature_dim, cfg.a_out, bounded=bounded)
+        self.channel = make_channel(cfg)
+        self.decoder = Decoder(cfg.num_devices, cfg.a_out, cfg.num_classes, cfg.hidden)
+
+    # -- construction -------------------------------------------------------------------
+    @classmethod
+    def build(cls, cfg: SystemConfig, with_extractor: bool = True, seed: int = 0) -> "EdgeInferenceSystem":
+        extractor = None
+        if with_extractor:
+            extractor, resolved = build_extractor(cfg.backbone, cfg.weights, seed=seed)
+        return cls(cfg, extractor)
+
+    def head_state_dict(self) -> dict[str, torch.Tensor]:
+        """Compressors + decoder: what adaptation changes when the backbone is frozen."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(("extractor.", "channel."))}
+
+    def set_snr(self, snr_db: float | Sequence[float]) -> None:
+        """Move the deployed system to other links (the KD step's target SNR)."""
+        if isinstance(snr_db, (int, float)):
+            snr_db = [float(snr_db)] * self.cfg.num_devices
+        self.channel.set_snr(list(snr_db))
+
+    # -- device side ----------------------------------------------------------------------
+    def extract(self, views: torch.Tensor) -> torch.Tensor:
+        """[B, K, 3, h, w] views (uint8 or normalised float) -> [B, K, a_in] semantic features f."""
+        if self.extractor is None:
+            raise RuntimeError("this system was built without an extractor; use cached features")
+        b, k = views.shape[:2]
+        x = preprocess(views.flatten(0, 1)) if views.dtype == torch.uint8 else views.flatten(0, 1)
+        return self.extractor(x).view(b, k, -1)
+
+    def device_encode(self, k: int, view: torch.Tensor) -> torch.Tensor:
+        """Device k: [B, 3, h, w] view -> [B, a_out] channel input z^k."""
+        x = preprocess(view) if view.dtype == torch.uint8 else view
+        return self.compressors.devices[k](self.extractor(x))
+
+    def device_compress(self, k: int, f: torch.Tensor) -> torch.Tensor:
+        """Device k: [B, a_in] backbone features -> [B, a_out] channel input z^k."""
+        return self.compressors.devices[k](f)
+
+    def device_link(self, k: int, snr_db: float | None = None) -> nn.Module:
+        """A one-device copy of device k's link (its own SNR, same modem settings)."""
+        snr = self.cfg.snr_db[k] if snr_db is None else snr_db
+        return make_channel(self.cfg, [snr])
+
+    # -- server side ----------------------------------------------------------------------
+    def server_decode(self, z_hat: torch.Tensor) -> torch.Tensor:
+        """[B, K, a_out] received features -> [B, C] logits."""
+        return self.decoder(z_hat)
+
+    # -- joint ----------------------------------------------------------------------------
+    def encode_features(self, f: torch.Tensor) -> torch.Tensor:
+        return self.compressors(f)
+
+    def forward_features(self, f: torch.Tensor, return_received: bool = False):
+        """[B, K, a_in] features -> logits (and the received z_hat for alignment losses)."""
+        z_hat = self.channel(self.compressors(f))
+        logits = self.decoder(z_hat)
+        return (logits, z_hat) if return_received else logits
+
+    def forward(self, views: torch.Tensor, return_received: bool = False):
+        return self.forward_features(self.extract(views), return_received)
