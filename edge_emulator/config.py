@@ -64,6 +64,7 @@ class SystemConfig:
     mapping: str = "gray"
     rsin_r: int = 3
     hidden: int = 256  # decoder width
+    feature_norm: bool | None = None  # standardise backbone features (None: on for weights 'none')
 
     def __post_init__(self) -> None:
         self.validate()
@@ -84,6 +85,8 @@ class SystemConfig:
         if self.num_classes < 2:
             raise ConfigError(f"need at least 2 classes, got {self.num_classes}")
         self.snr_db = _snr_list(self.snr_db, self.num_devices)
+        if self.feature_norm is None:
+            self.feature_norm = self.weights == "none"
 
     @property
     def a_out(self) -> int:

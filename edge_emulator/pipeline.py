@@ -106,6 +106,8 @@ def build_system(folder: MultiDomainImageFolder, ex: Extractor | None, *, backbo
     cfg = SystemConfig(num_classes=len(folder.classes), classes=list(folder.classes), num_devices=num_devices,
                        backbone=backbone, weights=weights, feature_dim=FEATURE_DIMS[backbone], cr=cr,
                        channel=channel, snr_db=snr_db, bits=bits, **kw)
+    if finetune:
+        cfg.feature_norm = False  # the statistics would drift as the backbone trains
     return EdgeInferenceSystem(cfg, ex.module if (finetune and ex is not None) else None)
 
 

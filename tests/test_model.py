@@ -28,7 +28,7 @@ def test_other_view_counts():
 
 
 def _cfg(**kw):
-    base = dict(num_classes=5, backbone="resnet18", feature_dim=512, cr=0.1, snr_db=[5.0] * 4)
+    base = dict(num_classes=5, backbone="resnet18", feature_dim=512, cr=0.1, snr_db=[5.0] * 4, feature_norm=False)
     base.update(kw)
     return SystemConfig(**base)
 
@@ -128,3 +128,22 @@ def test_imagenet_weights_from_the_hub_cache(mobilenet_torch_home):
     m, resolved = build_extractor("mobilenet_v2", "imagenet")
     assert resolved.identity == "MobileNet_V2_Weights.IMAGENET1K_V1"
     assert m.eval()(torch.randn(1, 3, 150, 150)).shape == (1, 1280)
+
+
+def test_feature_standardisation_uses_source_statistics_per_device():
+    system = EdgeInferenceSystem(_cfg(feature_norm=True))
+    f = torch.randn(200, 4, 512) * torch.tensor([1.0, 2.0, 3.0, 4.0]).view(1, 4, 1) + 10
+    with pytest.raises(RuntimeError, match="not fitted"):
+        system.encode_features(f)
+    system.normalizer.fit(f)
+    g = system.normalizer(f)
+    torch.testing.assert_close(g.mean(0), torch.zeros(4, 512), atol=1e-4, rtol=0)
+    torch.testing.assert_close(g.std(0), torch.ones(4, 512), atol=1e-4, rtol=0)
+    # The device side standardises with its own device's statistics.
+    torch.testing.assert_close(system.normalizer(f[:, 2], device=2), g[:, 2])
+    assert "normalizer.mean" in system.head_state_dict()
+
+
+def test_feature_standardisation_defaults():
+    assert SystemConfig(num_classes=3, backbone="resnet18", weights="none").feature_norm is True
+    assert SystemConfig(num_classes=3, backbone="resnet18", weights="imagenet").feature_norm is False

@@ -6,8 +6,14 @@ Multicast scouting is off and everything listens on 127.0.0.1 with a fresh port 
 from __future__ import annotations
 
 import hashlib
+import os
+import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -153,7 +159,7 @@ def test_clients_reconnect_after_router_restart():
     with open_session(ZenohConfig(connect=[ep])) as a, open_session(ZenohConfig(connect=[ep])) as b:
         b.declare_subscriber(KS.predictions(), lambda s: got.append(s.payload.to_bytes()))
         b.liveliness().declare_subscriber(KS.alive_all(), lambda s: alive.append(s.kind), history=True)
-        a.liveliness().declare_token(KS.alive("server", "s0"))
+        token = a.liveliness().declare_token(KS.alive("server", "s0"))  # keep it: dropped = undeclared
         time.sleep(0.2)
         a.put(KS.predictions(), b"before")
         assert wait_for(lambda: b"before" in got, 5)
@@ -171,9 +177,48 @@ def test_clients_reconnect_after_router_restart():
             assert wait_for(delivered, 15, step=0.1), "clients did not reconnect within 15 s"
             # declarations are replayed too: the liveliness token comes back
             assert wait_for(lambda: alive.count(zenoh.SampleKind.PUT) >= 2, 5)
+            assert zenoh.SampleKind.DELETE in alive  # ...after the outage was seen
         finally:
+            token.undeclare()
             router.close()
         assert time.monotonic() - t0 < 15
+
+
+def _router_process(ep: str) -> subprocess.Popen:
+    code = "import sys; from edge_emulator.transport import run_router; run_router(sys.argv[1])"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    proc = subprocess.Popen([sys.executable, "-c", code, ep], env=env)
+    port = parse_endpoint(ep).port
+
+    def listening() -> bool:
+        with socket.socket() as so:
+            return so.connect_ex(("127.0.0.1", port)) == 0
+
+    assert wait_for(listening, 20, step=0.05), "router process did not come up"
+    return proc
+
+
+def test_clients_reconnect_after_router_process_sigkill():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = _router_process(ep)
+    got = []
+    try:
+        with open_session(ZenohConfig(connect=[ep])) as a, open_session(ZenohConfig(connect=[ep])) as b:
+            b.declare_subscriber(KS.features(0), lambda s: got.append(decode(s.payload, "features")["frame"]))
+            time.sleep(0.2)
+            a.put(KS.features(0), features_msg(frame=1, device=0))
+            assert wait_for(lambda: 1 in got, 5)
+            proc.send_signal(signal.SIGKILL)  # no goodbye: the clients see the TCP links drop
+            proc.wait(10)
+            proc = _router_process(ep)
+
+            def delivered() -> bool:
+                a.put(KS.features(0), features_msg(frame=2, device=0))
+                return 2 in got
+            assert wait_for(delivered, 15, step=0.1), "clients did not reconnect within 15 s"
+    finally:
+        proc.kill()
+        proc.wait(10)
 
 
 def test_client_open_waits_for_router_or_fails_fast():
@@ -302,6 +347,10 @@ def test_envelope_round_trip_with_torch_and_nested():
     assert commit["sha256"]["device/0"] == "cd"
     with pytest.raises(ValueError, match="reserved"):
         encode("x", v=2)
+    p = decode(encode("x", w=torch.nn.Parameter(torch.ones(2, 3))), schema={"w": Array(dtypes=("float32",), shape=(2, 3))})
+    np.testing.assert_array_equal(p["w"], np.ones((2, 3), np.float32))
+    with pytest.raises(TypeError, match="bfloat16 not sendable"):
+        encode("x", w=torch.ones(2, dtype=torch.bfloat16))
 
 
 @pytest.mark.parametrize("payload, expect, reason", [
@@ -380,7 +429,7 @@ def test_reject_counter_threads_and_safe_callback():
     def cb(x):
         if x == 1:
             raise KeyError("boom")
-        decode(b"\xff", "features")
+        decode(b"\xc1", "features")  # 0xc1: the one byte msgpack never uses
 
     wrapped = safe_callback(cb, c, name="test")
     wrapped(1)

@@ -8,7 +8,8 @@ The two sides can run separately, as the emulator's processes do:
   applies D.
 
 ``forward`` composes exactly these pieces, so the same weights give the same prediction either
-way. The backbone (theta_SRE) is shared by all devices; each device has its own compressor.
+way. The backbone (theta_SRE) is shared by all devices; each device has its own compressor (and, for
+random-init backbones, its own frozen feature standardisation, models/normalizer.py).
 The extractor is optional: with a frozen backbone the CPU path works from cached features
 (``forward_features``).
 """
@@ -24,6 +25,7 @@ from ..channels import build_channel
 from ..config import SystemConfig
 from .compressor import DeviceCompressors
 from .decoder import Decoder
+from .normalizer import FeatureNormalizer
 from .extractor import FEATURE_DIMS, build_extractor, preprocess
 
 
@@ -40,6 +42,7 @@ class EdgeInferenceSystem(nn.Module):
         self.cfg = cfg
         self.extractor = extractor
         bounded = cfg.channel == "digital"
+        self.normalizer = FeatureNormalizer(cfg.num_devices, cfg.feature_dim, enabled=cfg.feature_norm)
         self.compressors = DeviceCompressors(cfg.num_devices, cfg.feature_dim, cfg.a_out, bounded=bounded)
         self.channel = make_channel(cfg)
         self.decoder = Decoder(cfg.num_devices, cfg.a_out, cfg.num_classes, cfg.hidden)
@@ -74,11 +77,11 @@ class EdgeInferenceSystem(nn.Module):
     def device_encode(self, k: int, view: torch.Tensor) -> torch.Tensor:
         """Device k: [B, 3, h, w] view -> [B, a_out] channel input z^k."""
         x = preprocess(view) if view.dtype == torch.uint8 else view
-        return self.compressors.devices[k](self.extractor(x))
+        return self.device_compress(k, self.extractor(x))
 
     def device_compress(self, k: int, f: torch.Tensor) -> torch.Tensor:
         """Device k: [B, a_in] backbone features -> [B, a_out] channel input z^k."""
-        return self.compressors.devices[k](f)
+        return self.compressors.devices[k](self.normalizer(f, device=k))
 
     def device_link(self, k: int, snr_db: float | None = None) -> nn.Module:
         """A one-device copy of device k's link (its own SNR, same modem settings)."""
@@ -92,11 +95,11 @@ class EdgeInferenceSystem(nn.Module):
 
     # -- joint ----------------------------------------------------------------------------
     def encode_features(self, f: torch.Tensor) -> torch.Tensor:
-        return self.compressors(f)
+        return self.compressors(self.normalizer(f))
 
     def forward_features(self, f: torch.Tensor, return_received: bool = False):
         """[B, K, a_in] features -> logits (and the received z_hat for alignment losses)."""
-        z_hat = self.channel(self.compressors(f))
+        z_hat = self.channel(self.encode_features(f))
         logits = self.decoder(z_hat)
         return (logits, z_hat) if return_received else logits
 

@@ -31,14 +31,20 @@ def forward(system: nn.Module, x: torch.Tensor, return_received: bool = False):
     return system(x, return_received)
 
 
-def make_optimizer(system: nn.Module, cfg: TrainConfig, extra: list[nn.Module] | None = None) -> tuple[torch.optim.Optimizer, list[float]]:
-    """SGD with the paper's two learning rates (Table II): 1e-3 backbone, 1e-2 E_CCE and D."""
+def make_optimizer(system: nn.Module, cfg: TrainConfig, extra: list[nn.Module] | None = None,
+                   fused: bool = False) -> tuple[torch.optim.Optimizer, list[float]]:
+    """SGD with the paper's two learning rates (Table II): 1e-3 backbone, 1e-2 E_CCE and D.
+
+    ``fused=True`` uses torch's fused SGD kernel (same update, about half the optimiser time on
+    a CPU; the adaptation loops use it).
+    """
     groups = [{"params": list(system.compressors.parameters()) + list(system.decoder.parameters()), "lr": cfg.lr_head}]
     for m in extra or []:
         groups[0]["params"] += list(m.parameters())
     if cfg.finetune_backbone and system.extractor is not None:
         groups.append({"params": list(system.extractor.parameters()), "lr": cfg.lr_backbone})
-    opt = torch.optim.SGD(groups, lr=cfg.lr_head, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+    opt = torch.optim.SGD(groups, lr=cfg.lr_head, momentum=cfg.momentum, weight_decay=cfg.weight_decay,
+                          **({"fused": True} if fused else {}))
     return opt, [g["lr"] for g in groups]
 
 

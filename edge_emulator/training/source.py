@@ -26,6 +26,8 @@ def train_source(system: nn.Module, train, cfg: TrainConfig, val=None,
     cfg.validate()
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)  # channel noise and dropout draws
+    if train.kind == "features":
+        system.normalizer.fit(train.x)  # source statistics only (a no-op unless enabled)
     system.to(cfg.device)
     opt, base_lrs = make_optimizer(system, cfg)
     history = []
@@ -41,7 +43,7 @@ def train_source(system: nn.Module, train, cfg: TrainConfig, val=None,
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            total += float(loss) * len(y)
+            total += float(loss.detach()) * len(y)
             correct += int((logits.argmax(1) == y).sum())
             seen += len(y)
         row = {"epoch": e + 1, "loss": total / max(seen, 1), "train_accuracy": correct / max(seen, 1),

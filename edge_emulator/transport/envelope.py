@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import sys
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -66,16 +67,24 @@ class WireError(ValueError):
 
 
 # --------------------------------------------------------------------------- arrays
+def _is_tensor(a: Any) -> bool:
+    torch = sys.modules.get("torch")  # a tensor exists only if torch is imported already
+    return torch is not None and isinstance(a, torch.Tensor)
+
+
 def _to_numpy(a: Any) -> np.ndarray:
     if isinstance(a, np.ndarray):
         return a
-    if type(a).__module__.startswith("torch") and hasattr(a, "detach"):
-        return a.detach().cpu().numpy()
+    if _is_tensor(a):
+        t = a.detach().cpu()
+        if t.dtype.is_complex or str(t.dtype).removeprefix("torch.") not in ALLOWED_DTYPES:
+            raise TypeError(f"tensor dtype {t.dtype} not sendable; allowed: {', '.join(ALLOWED_DTYPES)}")
+        return t.numpy()
     raise TypeError(f"expected np.ndarray or torch.Tensor, got {type(a).__name__}")
 
 
 def _is_array_like(a: Any) -> bool:
-    return isinstance(a, np.ndarray) or (type(a).__module__.startswith("torch") and type(a).__name__ in ("Tensor", "Parameter"))
+    return isinstance(a, np.ndarray) or _is_tensor(a)
 
 
 def encode_array(a: Any) -> dict[str, Any]:

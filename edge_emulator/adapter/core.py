@@ -1,0 +1,214 @@
+"""The adaptation service, without any networking (the process main wires it to Zenoh).
+
+* collects the devices' offers into a durable :class:`~.store.OfferStore` (validated, deduped by
+  ``(frame, device)``, fsync-ed as they arrive; offers carry no label and none is stored);
+* holds the labeled source feature cache (the checkpoint's source domain through
+  :func:`edge_emulator.pipeline.domain_features`);
+* once ``adapt_after`` complete target samples are in, runs DASEIN (:func:`.dasein.adapt_system`:
+  step 1, then step 2 at the target SNR: the one configured, else the edge server's estimate);
+* turns the adapted system into one versioned rollout: a signed bundle per device (its
+  compressor) and one for the server (the decoder), persisted under ``state_dir/rollout/v<N>/``,
+  and a signed commit naming the switch frame and every bundle's SHA-256.
+
+Its state (``state_dir/state.json``) survives restarts: a restarted service neither loses a
+collected sample nor forgets (or repeats) a rollout it made.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..cache import FeatureSet
+from ..emulator.common import commit_signature, write_json_atomic
+from ..models import EdgeInferenceSystem
+from ..transport import WireError, decode, device_party, encode, pack_bundle
+from .store import OfferStore
+
+log = logging.getLogger(__name__)
+
+
+def _party_file(party: str) -> str:
+    return party.replace("/", "-") + ".bundle"
+
+
+def _write_bytes_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+class AdapterCore:
+    def __init__(self, system: EdgeInferenceSystem, source: FeatureSet, state_dir: Path, *, key: bytes, rejects,
+                 adapt_after: int = 200, snr_target: list[float] | None = None, adapt_kw: dict | None = None,
+                 fsync: bool = True) -> None:
+        self.system = system
+        self.cfg = system.cfg
+        self.K, self.a_in = self.cfg.num_devices, self.cfg.feature_dim
+        self.source = source
+        self.state_dir = Path(state_dir)
+        self.key = key
+        self.rejects = rejects
+        self.adapt_after = int(adapt_after)
+        self.snr_target_cfg = snr_target
+        self.adapt_kw = dict(adapt_kw or {})
+        self.store = OfferStore(self.state_dir / "offers.log", self.K, self.a_in, fsync=fsync)
+        self._lock = threading.Lock()
+        self.snr_est: list[float] | None = None
+        self.snr_est_t = 0.0
+        self.progress = 0.0
+        self.st = self._load_state()
+
+    # -- persisted state ---------------------------------------------------------------------
+    def _load_state(self) -> dict[str, Any]:
+        p = self.state_dir / "state.json"
+        st = {"state": "collecting", "version": 0, "published": 0, "rollouts": {}}
+        if p.exists():
+            try:
+                st.update(json.loads(p.read_text()))
+            except Exception as exc:  # noqa: BLE001
+                log.warning("adapter state %s unreadable (%s); starting fresh (offers are kept)", p, exc)
+        if st["state"] == "training":  # killed while training: train again from the stored samples
+            st["state"] = "collecting"
+        st["rollouts"] = {int(v): r for v, r in st.get("rollouts", {}).items()}
+        return st
+
+    def save(self) -> None:
+        write_json_atomic(self.state_dir / "state.json", {**self.st, "rollouts": {str(v): r for v, r in self.st["rollouts"].items()}})
+
+    @property
+    def state(self) -> str:
+        return self.st["state"]
+
+    def set_state(self, s: str, **extra) -> None:
+        self.st["state"] = s
+        self.st.update(extra)
+        self.save()
+
+    # -- inputs ------------------------------------------------------------------------------
+    def on_offer(self, payload: Any, key_device: int | None = None) -> bool:
+        msg = decode(payload, "offer")
+        k, frame, version = msg["device"], msg["frame"], msg["version"]
+        if not 0 <= k < self.K:
+            raise WireError("unknown_device", f"device {k} is not one of the {self.K} devices")
+        if key_device is not None and key_device != k:
+            raise WireError("device_mismatch", f"offer of device {k} on device {key_device}'s key")
+        f = msg["f"]
+        if f.shape != (self.a_in,):
+            raise WireError("wrong_shape", f"f has shape {list(f.shape)}, expected [{self.a_in}]")
+        if not np.isfinite(f).all():
+            raise WireError("non_finite", "f holds NaN / inf")
+        if frame < 0:
+            raise WireError("implausible_frame", f"negative frame id {frame}")
+        if not 0 <= version <= self.st["published"]:
+            raise WireError("unknown_version", f"model version {version} was never published")
+        # msg.get("label") is never read: adaptation is label-free
+        return self.store.add(frame, k, f)
+
+    def on_snr(self, payload: Any) -> None:
+        msg = decode(payload, "snr")
+        est = msg["snr_db"]
+        if len(est) != self.K:
+            raise WireError("wrong_shape", f"{len(est)} SNR values for {self.K} devices")
+        if any(math.isinf(e) for e in est):
+            raise WireError("non_finite", "infinite SNR estimate")
+        with self._lock:
+            self.snr_est, self.snr_est_t = [float(e) for e in est], time.time()
+
+    def ready(self) -> bool:
+        return self.state == "collecting" and self.st["version"] == 0 and self.store.num_complete >= self.adapt_after
+
+    def target_snr(self) -> tuple[list[float], str]:
+        if self.snr_target_cfg is not None:
+            return list(self.snr_target_cfg), "config"
+        with self._lock:
+            est = self.snr_est
+        if est is not None and all(math.isfinite(e) for e in est):
+            return [round(e, 2) for e in est], "server estimate"
+        return list(self.cfg.snr_db), "source SNR (no estimate)"
+
+    # -- adaptation --------------------------------------------------------------------------
+    def train(self) -> tuple[EdgeInferenceSystem, dict]:
+        from .dasein import adapt_system
+
+        x, frames = self.store.samples(self.adapt_after)
+        snr, where = self.target_snr()
+        log.info("DASEIN on %d target samples (frames %d..%d), target SNR %s (%s)", len(frames), frames[0],
+                 frames[-1], snr, where)
+
+        def prog(stage, e, total):
+            self.progress = e / max(total, 1)
+
+        new, hist = adapt_system(self.system, self.source, torch.from_numpy(x), snr_target=snr, on_epoch=prog,
+                                 **self.adapt_kw)
+        hist.update(snr_target=snr, snr_target_source=where, n_target=len(frames))
+        return new, hist
+
+    def make_rollout(self, new: EdgeInferenceSystem, hist: dict) -> int:
+        """Sign and persist the bundles of the next version; returns it."""
+        v = self.st["published"] + 1
+        meta = {"snr_target": hist.get("snr_target"), "n_target": hist.get("n_target")}
+        parties: dict[str, bytes] = {}
+        for k in range(self.K):
+            state = {n: t.detach().cpu().contiguous() for n, t in new.compressors.devices[k].state_dict().items()}
+            parties[device_party(k)] = pack_bundle(state, version=v, party=device_party(k), key=self.key, meta=meta)
+        dec = {n: t.detach().cpu().contiguous() for n, t in new.decoder.state_dict().items()}
+        parties["server"] = pack_bundle(dec, version=v, party="server", key=self.key, meta=meta)
+        sha = {}
+        for party, blob in parties.items():
+            _write_bytes_atomic(self.state_dir / "rollout" / f"v{v}" / _party_file(party), blob)
+            sha[party] = json.loads(decode(blob, "weights")["header"])["sha256"]
+        self.st["published"] = v
+        self.st["rollouts"][v] = {"sha256": sha, "trained_at": time.time(), "switch_frame": None,
+                                  "history": {k: hist[k] for k in ("seconds", "implementation", "snr_target",
+                                                                   "snr_target_source", "n_target") if k in hist}}
+        self.set_state("rolling_out")
+        return v
+
+    def bundles(self, v: int) -> dict[str, bytes]:
+        d = self.state_dir / "rollout" / f"v{v}"
+        out = {}
+        for party in [device_party(k) for k in range(self.K)] + ["server"]:
+            p = d / _party_file(party)
+            if p.exists():
+                out[party] = p.read_bytes()
+        return out
+
+    def commit(self, v: int, switch_frame: int) -> bytes:
+        r = self.st["rollouts"][v]
+        if r.get("switch_frame") is None:
+            r["switch_frame"] = int(switch_frame)
+            r["committed_at"] = time.time()
+            self.set_state("committing")
+        return self.commit_payload(v)
+
+    def commit_payload(self, v: int) -> bytes | None:
+        r = self.st["rollouts"].get(v)
+        if not r or r.get("switch_frame") is None:
+            return None
+        sha = dict(r["sha256"])
+        return encode("commit", version=v, switch_frame=int(r["switch_frame"]), sha256=sha, t=time.time(),
+                      sig=commit_signature(self.key, v, int(r["switch_frame"]), sha))
+
+    def finish(self, v: int, switched_at: float) -> None:
+        r = self.st["rollouts"][v]
+        r["switched_at"] = switched_at
+        r["redeploy_seconds"] = max(0.0, switched_at - r["trained_at"])
+        self.st["version"] = v
+        self.set_state("committed")
+
+    def close(self) -> None:
+        self.store.close()

@@ -1,0 +1,253 @@
+"""`edge-emu adapter`: the adaptation service as its own process on the Zenoh network.
+
+Subscribes to ``device/*/offer`` (unlabeled backbone features), ``server/snr`` (the link SNR
+estimates) and every process's status (``status/*/*``: the rollout acknowledgements);
+publishes ``adapter/status``, the bundles ``rollout/<v>/device/<k>`` and ``rollout/<v>/server``
+(congestion control BLOCK) and the signed ``rollout/commit``; answers queries on
+``rollout/**`` with the latest bundles and commit (for parties that start after a rollout);
+declares ``alive/adapter/<id>``.
+
+Rollout: publish the bundles, wait until the server and every device that is up report the
+new version staged (re-publishing every 2 s), then commit at a switch frame ``margin`` seconds
+ahead of the devices' clock, re-publish the commit until every party reports the switch.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from ..transport import KeySpace, ZenohConfig, decode, device_index, device_party, encode, load_key, publish_bundle, safe_callback
+from ..emulator.common import ProcessRuntime, limit_threads, rollout_all, status_all
+from ..emulator.net import AliveTracker, block_publisher
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class AdapterOptions:
+    checkpoint: Path
+    connect: list[str]
+    state_dir: Path
+    system: str = "default"
+    id: str = "0"
+    key: str | None = None
+    adapt_after: int = 200
+    snr_target: list[float] | None = None
+    epochs: int = 30
+    finetune_epochs: int = 10
+    batch_size: int = 16
+    seed: int = 0
+    margin_s: float = 0.5
+    ack_timeout_s: float = 60.0
+    parent_pid: int | None = None
+    stats: Path | None = None
+    insecure_dev_key: bool = False
+    data: str | None = None
+    fsync: bool = True
+    threads: int = 1
+    extra: dict = field(default_factory=dict)
+
+
+def _source_features(system, meta, data: str | None):
+    from ..pipeline import Extractor, domain_features, open_dataset
+
+    folder = open_dataset(data if data is not None else meta.get("data"))
+    source = meta.get("source") or folder.domains[0]
+    ex = Extractor(system.extractor, system.cfg.backbone, system.cfg.weights, meta.get("weights_identity", ""))
+    fs = domain_features(folder, [source], ex, system.cfg, max_per_class=meta.get("max_per_class"),
+                         show_progress=False)[source]
+    return fs
+
+
+def run_adapter(o: AdapterOptions) -> dict[str, Any]:
+    from ..checkpoint import load_checkpoint
+    from .core import AdapterCore
+
+    ks = KeySpace(o.system)
+    rt = ProcessRuntime("adapter", o.id, ks, parent_pid=o.parent_pid, stats_path=o.stats)
+    rt.install_signals()
+    key = load_key(o.key, allow_insecure_default=o.insecure_dev_key)
+    limit_threads(o.threads)
+    system, meta = load_checkpoint(o.checkpoint, with_extractor=True)
+    source = _source_features(system, meta, o.data)
+    system.extractor = None
+    core = AdapterCore(system, source, o.state_dir, key=key, rejects=rt.rejects, adapt_after=o.adapt_after,
+                       snr_target=o.snr_target, fsync=o.fsync,
+                       adapt_kw={"epochs": o.epochs, "finetune_epochs": o.finetune_epochs,
+                                 "batch_size": o.batch_size, "seed": o.seed})
+    K = core.K
+    statuses: dict[tuple[str, str], dict] = {}
+    st_lock = threading.Lock()
+    train_box: dict[str, Any] = {}
+
+    def status() -> dict[str, Any]:
+        v = core.st["published"]
+        r = core.st["rollouts"].get(v, {}) if v else {}
+        return {"state": core.state, "version": core.st["version"], "staged": v if v > core.st["version"] else None,
+                "counters": {"offers": core.store.records, "samples": core.store.num_complete,
+                             "duplicates": core.store.duplicates, "adapt_after": core.adapt_after},
+                "info": {"progress": core.progress, "snr_estimate": core.snr_est, "published": v,
+                         "switch_frame": r.get("switch_frame"), "trained_at": r.get("trained_at"),
+                         "switched_at": r.get("switched_at"), "redeploy_seconds": r.get("redeploy_seconds"),
+                         "history": r.get("history"), "error": core.st.get("error")}}
+
+    def stats() -> dict[str, Any]:
+        s = status()
+        return {"state": s["state"], "version": s["version"], **s["counters"], "rollouts": core.st["rollouts"],
+                "offer_keys": len(core.store.keys())}
+
+    rt.status_fn, rt.stats_fn = status, stats
+    session = rt.open(ZenohConfig(connect=o.connect))
+    try:
+        pub_status = block_publisher(session, ks.adapter_status())
+        pub_commit = block_publisher(session, ks.rollout_commit())
+
+        def on_offer(sample) -> None:
+            core.on_offer(sample.payload, device_index(str(sample.key_expr)))
+
+        def on_snr(sample) -> None:
+            core.on_snr(sample.payload)
+
+        def on_status(sample) -> None:
+            msg = decode(sample.payload, "status")
+            with st_lock:
+                statuses[(msg["role"], msg["id"])] = msg
+
+        def on_query(query) -> None:
+            v = core.st["published"]
+            if not v:
+                return
+            sel = query.key_expr
+            for party, blob in core.bundles(v).items():
+                k = ks.rollout_server(v) if party == "server" else ks.rollout_device(v, int(party.split("/")[1]))
+                if sel.intersects(zenoh.KeyExpr(k)):
+                    query.reply(k, blob)
+            c = core.commit_payload(v)
+            if c is not None and sel.intersects(zenoh.KeyExpr(ks.rollout_commit())):
+                query.reply(ks.rollout_commit(), c)
+
+        subs = [session.declare_subscriber(ks.offers_all(), safe_callback(on_offer, rt.rejects, name="offer")),
+                session.declare_subscriber(ks.snr(), safe_callback(on_snr, rt.rejects, name="snr")),
+                session.declare_subscriber(status_all(ks), safe_callback(on_status, rt.rejects, name="status"))]
+        queryable = session.declare_queryable(rollout_all(ks), safe_callback(on_query, rt.rejects, name="query"))
+        alive = AliveTracker(session, ks, rt.rejects)
+        rt.declare_alive()
+
+        last_pub = last_adapter_status = 0.0
+
+        def adapter_status() -> None:
+            pub_status.put(encode("adapter_status", state=core.state, version=core.st["version"], t=time.time(),
+                                  progress=float(core.progress),
+                                  detail=f"{core.store.num_complete}/{core.adapt_after} samples"))
+
+        def publish_bundles(v: int) -> None:
+            for party, blob in core.bundles(v).items():
+                k = ks.rollout_server(v) if party == "server" else ks.rollout_device(v, int(party.split("/")[1]))
+                publish_bundle(session, k, blob)
+
+        def parties_up() -> list[tuple[str, str]]:
+            out = [("server", s) for s in sorted(alive.ids("server"))]
+            out += [("device", str(k)) for k in sorted(alive.devices()) if 0 <= k < K]
+            return out
+
+        def reported(v: int, need_active: bool) -> tuple[bool, float | None]:
+            up = parties_up()
+            if not any(r == "server" for r, _ in up):
+                return False, None
+            with st_lock:
+                last = None
+                for p in up:
+                    s = statuses.get(p)
+                    if s is None:
+                        return False, None
+                    if s["version"] >= v:
+                        last = max(last or 0.0, s.get("switched_at") or 0.0)
+                        continue
+                    if need_active or s.get("staged") != v:
+                        return False, None
+                    party = "server" if p[0] == "server" else device_party(int(p[1]))
+                    if s.get("staged_sha") != core.st["rollouts"][v]["sha256"].get(party):
+                        return False, None
+            return True, last
+
+        def device_frame_now() -> int | None:
+            now, best = time.time(), None
+            with st_lock:
+                for (role, _), s in statuses.items():
+                    if role == "device" and s.get("frame") is not None and s.get("fps"):
+                        f = s["frame"] + (now - s["t"]) * s["fps"]
+                        fps = s["fps"]
+                        best = max(best or (f, fps), (f, fps))
+            if best is None:
+                return None
+            f, fps = best
+            return int(math.ceil(f + max(2.0, o.margin_s * fps)))
+
+        while not rt.stop.is_set():
+            now = time.time()
+            state = core.state
+            if state == "collecting" and core.ready() and "thread" not in train_box:
+                core.set_state("training")
+
+                def work() -> None:
+                    try:
+                        train_box["result"] = core.train()
+                    except Exception as exc:  # noqa: BLE001
+                        log.exception("adaptation failed")
+                        train_box["error"] = exc
+
+                train_box["thread"] = threading.Thread(target=work, name="dasein", daemon=True)
+                train_box["thread"].start()
+            elif state == "training" and "thread" in train_box and not train_box["thread"].is_alive():
+                th = train_box.pop("thread")
+                th.join()
+                if "error" in train_box:
+                    core.set_state("failed", error=str(train_box.pop("error")).splitlines()[0][:200])
+                else:
+                    new, hist = train_box.pop("result")
+                    v = core.make_rollout(new, hist)
+                    log.info("version %d trained (%s); publishing bundles", v, hist.get("implementation"))
+                    publish_bundles(v)
+                    last_pub = time.time()
+            elif state == "rolling_out":
+                v = core.st["published"]
+                ok, _ = reported(v, need_active=False)
+                frame = device_frame_now()
+                if ok and frame is not None:
+                    pub_commit.put(core.commit(v, frame))
+                    log.info("version %d committed at frame %d", v, frame)
+                    last_pub = time.time()
+                elif now - last_pub > 2.0:
+                    publish_bundles(v)
+                    last_pub = now
+            elif state == "committing":
+                v = core.st["published"]
+                ok, switched_at = reported(v, need_active=True)
+                if ok:
+                    core.finish(v, switched_at or now)
+                    log.info("version %d live everywhere, %.2f s after training", v,
+                             core.st["rollouts"][v]["redeploy_seconds"])
+                elif now - last_pub > 2.0:
+                    pub_commit.put(core.commit_payload(v))
+                    last_pub = now
+            if now - last_adapter_status > 0.5:
+                last_adapter_status = now
+                adapter_status()
+            rt.tick()
+            rt.stop.wait(0.05)
+        alive.undeclare()
+        queryable.undeclare()
+        for s in subs:
+            s.undeclare()
+    finally:
+        core.close()
+        rt.close()
+    return stats()

@@ -1,0 +1,240 @@
+"""`edge-emu router | device | server | adapter | up` and the emulator demo (`edge-emu demo`)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from ._app import app, console, friendly, print_table
+
+DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image>; default: the data the checkpoint was trained on"
+CONNECT_HELP = "Router endpoint(s) to connect to, e.g. tcp/10.0.0.1:7447 (default tcp/127.0.0.1:7447)"
+KEY_HELP = "Weight-signing key (hex:<hex> | text:<text> | bare); default: $EDGE_EMU_KEY"
+
+
+def _setup(role: str, pid: str, verbose: bool) -> None:
+    from ..emulator.common import setup_process_logging
+
+    setup_process_logging(role, pid, verbose)
+
+
+def _errors():
+    from ..transport import TransportError
+
+    return (TransportError,)
+
+
+@app.command()
+@friendly
+def router(
+    listen: str = typer.Option("tcp/127.0.0.1:7447", "--listen", help="Endpoint to listen on"),
+    system: str = typer.Option("default", "--system", help="System id (key prefix edge/<system>)"),
+    parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Run the Zenoh router of the emulator (a Python session in router mode)."""
+    import threading
+
+    from ..emulator.common import ProcessRuntime
+    from ..transport import KeySpace, TransportError, parse_endpoint, run_router
+
+    _setup("router", "0", verbose)
+    parse_endpoint(listen)
+    ks = KeySpace(system)
+    rt = ProcessRuntime("router", "0", ks, parent_pid=parent_pid)
+    rt.install_signals()
+    keep: list = []
+
+    def ready(session) -> None:
+        keep.append(session.liveliness().declare_token(ks.alive("router", "0")))
+        console.print(f"router listening on {listen}", highlight=False)
+
+    try:
+        run_router(listen, rt.stop, on_ready=ready)
+    except TransportError as exc:
+        raise ValueError(str(exc)) from None
+
+
+@app.command()
+@friendly
+def device(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="Checkpoint directory (from `train`)"),
+    index: int = typer.Option(..., "--index", "-k", help="Device index k (its view of each scene)"),
+    connect: List[str] = typer.Option([], "--connect", help=CONNECT_HELP),
+    system: str = typer.Option("default", "--system", help="System id"),
+    data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP),
+    domain: Optional[str] = typer.Option(None, "--domain", help="Target domain to replay (default: one that is not the source)"),
+    fps: float = typer.Option(4.0, "--fps", help="Frames per second"),
+    t0: float = typer.Option(0.0, "--t0", help="Unix time of frame 0 (all devices must agree)"),
+    snr: Optional[float] = typer.Option(None, "--snr", help="This device's link SNR in dB (default: the checkpoint's)"),
+    offer_every: int = typer.Option(1, "--offer-every", help="Offer the backbone features of every N-th frame (0: never)"),
+    max_per_class: Optional[int] = typer.Option(None, "--max-per-class", help="Replay only the first N images of each class"),
+    builtin_per_class: int = typer.Option(60, "--builtin-per-class", hidden=True),
+    seed: int = typer.Option(0, "--seed", help="Stream order and channel-noise seed"),
+    wait_peers: float = typer.Option(60.0, "--wait-peers", help="Seconds to wait for all devices and the server before streaming"),
+    duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds of streaming"),
+    key: Optional[str] = typer.Option(None, "--key", help=KEY_HELP),
+    insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
+    stats: Optional[Path] = typer.Option(None, "--stats", help="Write this process's counters to a JSON file"),
+    parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Run device k: replay the target stream, encode view k, send it over its link."""
+    from ..device.main import DeviceOptions, run_device
+
+    _setup("device", str(index), verbose)
+    if fps <= 0:
+        raise ValueError(f"--fps must be > 0, got {fps}")
+    try:
+        run_device(DeviceOptions(checkpoint=checkpoint, index=index, connect=list(connect), system=system, key=key,
+                                 data=data, domain=domain, max_per_class=max_per_class,
+                                 builtin_per_class=builtin_per_class, fps=fps, t0=t0, snr=snr,
+                                 offer_every=offer_every, seed=seed, parent_pid=parent_pid, stats=stats,
+                                 wait_peers=wait_peers, duration=duration, insecure_dev_key=insecure_dev_key))
+    except _errors() as exc:
+        raise ValueError(str(exc)) from None
+
+
+@app.command()
+@friendly
+def server(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="Checkpoint directory (from `train`)"),
+    connect: List[str] = typer.Option([], "--connect", help=CONNECT_HELP),
+    system: str = typer.Option("default", "--system", help="System id"),
+    deadline_ms: float = typer.Option(500.0, "--deadline-ms", help="Wait this long for a frame's missing views"),
+    key: Optional[str] = typer.Option(None, "--key", help=KEY_HELP),
+    insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
+    stats: Optional[Path] = typer.Option(None, "--stats", help="Write this process's counters to a JSON file"),
+    parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Run the edge server: align the K views of each frame, decode, publish predictions and SNR estimates."""
+    from ..server.main import ServerOptions, run_server
+
+    _setup("server", "0", verbose)
+    if deadline_ms <= 0:
+        raise ValueError(f"--deadline-ms must be > 0, got {deadline_ms}")
+    try:
+        run_server(ServerOptions(checkpoint=checkpoint, connect=list(connect), system=system, key=key,
+                                 deadline_ms=deadline_ms, parent_pid=parent_pid, stats=stats,
+                                 insecure_dev_key=insecure_dev_key))
+    except _errors() as exc:
+        raise ValueError(str(exc)) from None
+
+
+@app.command()
+@friendly
+def adapter(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="Checkpoint directory (from `train`)"),
+    state_dir: Path = typer.Option(Path("runs/adapter-state"), "--state-dir", help="Where collected samples and rollouts are kept (survives restarts)"),
+    connect: List[str] = typer.Option([], "--connect", help=CONNECT_HELP),
+    system: str = typer.Option("default", "--system", help="System id"),
+    data: Optional[str] = typer.Option(None, "--data", help="Dataset of the labeled source domain (default: the checkpoint's)"),
+    adapt_after: int = typer.Option(200, "--adapt-after", help="Adapt once this many complete target samples are collected"),
+    snr_target: Optional[str] = typer.Option(None, "--snr-target", help="Step-2 SNR in dB, one or per device (default: the server's estimate)"),
+    epochs: int = typer.Option(30, "--epochs", help="DASEIN step-1 epochs E"),
+    finetune_epochs: int = typer.Option(10, "--finetune-epochs", help="DASEIN step-2 epochs E_f"),
+    batch_size: int = typer.Option(16, "--batch-size"),
+    seed: int = typer.Option(0, "--seed"),
+    margin: float = typer.Option(0.5, "--margin", help="Commit the switch this many seconds ahead of the devices"),
+    key: Optional[str] = typer.Option(None, "--key", help=KEY_HELP),
+    insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
+    no_fsync: bool = typer.Option(False, "--no-fsync", hidden=True),
+    stats: Optional[Path] = typer.Option(None, "--stats", help="Write this process's counters to a JSON file"),
+    parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Run the adaptation service: collect unlabeled target features, run DASEIN, roll the new weights out."""
+    from ..adapter.main import AdapterOptions, run_adapter
+    from ..checkpoint import read_config
+    from ..config import parse_snr
+
+    _setup("adapter", "0", verbose)
+    if adapt_after < 1:
+        raise ValueError(f"--adapt-after must be >= 1, got {adapt_after}")
+    k = int(read_config(checkpoint)["system"]["num_devices"])
+    try:
+        run_adapter(AdapterOptions(checkpoint=checkpoint, connect=list(connect), state_dir=state_dir, system=system,
+                                   key=key, adapt_after=adapt_after,
+                                   snr_target=parse_snr(snr_target, k) if snr_target else None, epochs=epochs,
+                                   finetune_epochs=finetune_epochs, batch_size=batch_size, seed=seed, margin_s=margin,
+                                   parent_pid=parent_pid, stats=stats, insecure_dev_key=insecure_dev_key, data=data,
+                                   fsync=not no_fsync))
+    except _errors() as exc:
+        raise ValueError(str(exc)) from None
+
+
+REPORT_ROWS = ("devices", "frames_decoded", "frames_incomplete", "frames_lost", "mismatched_version_frames",
+               "accuracy_before", "accuracy_after", "redeploy_seconds", "latency_ms_p50", "latency_ms_p99",
+               "throughput_fps")
+
+
+def print_report(r: dict) -> None:
+    rows = [{"metric": k, "value": r.get(k)} for k in REPORT_ROWS]
+    rows.insert(1, {"metric": "frames_sent", "value": ", ".join(f"{k}:{v}" for k, v in r["frames_sent"].items())})
+    rows.append({"metric": "versions", "value": ", ".join(
+        f"v{v['version']} ({v['frames']} frames" + (f", from frame {v['switch_frame']}" if v.get("switch_frame") is not None else "") + ")"
+        for v in r["versions"])})
+    rows.append({"metric": "rejected_messages", "value": r["rejected_messages"]["total"]})
+    rows.append({"metric": "link SNR set / estimated (dB)", "value": " ".join(f"{s:g}" for s in r["link_snr_db"]) + " / " + (
+        " ".join("-" if s is None else f"{s:.2f}" for s in r["snr_estimate_db"]) if r.get("snr_estimate_db") else "-")})
+    print_table(f"edge-emu up: {r['backbone']}, {r['source_domain']} -> {r['target_domain']}", rows)
+    console.print(f"report: {r.get('report_path')}")
+
+
+@app.command()
+@friendly
+def up(
+    devices: int = typer.Option(4, "--devices", help="K, number of device processes"),
+    data: Optional[str] = typer.Option(None, "--data", help="Dataset folder (default: the built-in data)"),
+    source: Optional[str] = typer.Option(None, "--source", help="Labeled source domain (when training a model first)"),
+    target: Optional[str] = typer.Option(None, "--target", help="Target domain the devices replay (default: one that is not the source)"),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Source model; default: train one first"),
+    fps: float = typer.Option(4.0, "--fps", help="Frames per second of the stream"),
+    duration: float = typer.Option(120.0, "--duration", help="Seconds of streaming"),
+    adapt_after: int = typer.Option(120, "--adapt-after", help="Adapt once this many complete target samples are collected"),
+    report: Optional[Path] = typer.Option(None, "--report", help="Write the report JSON here (default OUT/report.json)"),
+    out: Path = typer.Option(Path("runs/up"), "--out", help="Run directory (logs, stats, adapter state, source model)"),
+    snr: Optional[str] = typer.Option("2,0,-2,0", "--snr", help="The devices' link SNRs in dB, one or per device ('' = the checkpoint's)"),
+    snr_target: Optional[str] = typer.Option(None, "--snr-target", help="Step-2 SNR override (default: the server's estimate)"),
+    after_redeploy: Optional[float] = typer.Option(None, "--after-redeploy", help="Stop this many seconds after the redeploy"),
+    backbone: str = typer.Option("resnet18", "--backbone", help="Backbone of the source model trained first"),
+    epochs: int = typer.Option(30, "--epochs", help="Epochs of the source model trained first"),
+    source_snr: float = typer.Option(10.0, "--source-snr", help="SNR (dB) of the source model trained first"),
+    max_per_class: Optional[int] = typer.Option(None, "--max-per-class", help="Use only the first N images of each class"),
+    builtin_per_class: int = typer.Option(40, "--builtin-per-class", help="Size of the generated built-in data"),
+    adapt_epochs: int = typer.Option(30, "--adapt-epochs", help="DASEIN step-1 epochs"),
+    finetune_epochs: int = typer.Option(10, "--finetune-epochs", help="DASEIN step-2 epochs"),
+    deadline_ms: float = typer.Option(500.0, "--deadline-ms", help="Server deadline for a frame's missing views"),
+    port: Optional[int] = typer.Option(None, "--port", help="Router port on 127.0.0.1 (default: a free one)"),
+    system: str = typer.Option("default", "--system", help="System id"),
+    live: Optional[bool] = typer.Option(None, "--live/--no-live", help="Live table (default: when stdout is a terminal)"),
+    seed: int = typer.Option(0, "--seed"),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Start router, server, adaptation service and K devices; stream, adapt, redeploy live; report."""
+    from ..emulator.up import UpOptions, run_up
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    r = run_up(UpOptions(devices=devices, data=data, source=source, target=target, checkpoint=checkpoint, fps=fps,
+                         duration=duration, adapt_after=adapt_after, report=report, out=out, snr=snr or None,
+                         snr_target=snr_target, after_redeploy=after_redeploy, backbone=backbone, epochs=epochs,
+                         source_snr=source_snr, max_per_class=max_per_class, builtin_per_class=builtin_per_class,
+                         adapt_epochs=adapt_epochs, finetune_epochs=finetune_epochs, deadline_ms=deadline_ms,
+                         port=port, system=system, live=live, seed=seed, verbose=verbose),
+               say=lambda s: console.print(s, highlight=False))
+    print_report(r)
+
+
+def run_demo(out: Path, duration: float = 150.0) -> dict:
+    """`make demo`: `up --devices 4` on the built-in data, bounded in time; prints the summary."""
+    from ..emulator.up import UpOptions, run_up
+
+    r = run_up(UpOptions(devices=4, out=Path(out), duration=duration, after_redeploy=45.0),
+               say=lambda s: console.print(s, highlight=False))
+    print_report(r)
+    return r

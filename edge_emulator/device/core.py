@@ -1,0 +1,87 @@
+"""Device k of the emulator, without any networking (the process main wires it to Zenoh).
+
+Per frame: view k of the scene -> E_SRE (the shared, frozen backbone) -> E_CCE^k (this device's
+compressor, of the frame's model version) -> the device's own link (analog AWGN at its SNR, or
+the digital modem chain) -> a ``features`` envelope with the channel output ``z_hat`` as raw
+float32 bytes, the frame id, device id, model version and timestamps. Every ``offer_every``-th
+frame (by frame id, so all devices offer the same frames) it also makes an ``offer`` envelope
+with the un-compressed backbone feature ``f`` (float16) for the adaptation service; offers carry
+no label.
+
+Weight updates arrive as signed bundles and commits (:class:`VersionManager`); the compressor of
+a new version is used from its commit's switch frame on, exactly.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import torch
+
+from ..models import EdgeInferenceSystem
+from ..models.extractor import preprocess
+from ..transport import device_party, encode
+from ..emulator.versioning import VersionManager
+
+log = logging.getLogger(__name__)
+
+
+class DeviceCore:
+    def __init__(self, system: EdgeInferenceSystem, k: int, *, key: bytes, rejects, snr_db: float | None = None,
+                 offer_every: int = 0, seed: int = 0) -> None:
+        if system.extractor is None:
+            raise ValueError("a device needs the backbone (load the checkpoint with its extractor)")
+        if not 0 <= k < system.cfg.num_devices:
+            raise ValueError(f"device index {k} outside 0..{system.cfg.num_devices - 1}")
+        self.k = k
+        self.cfg = system.cfg
+        self.extractor = system.extractor.eval()
+        self.compressor = system.compressors.devices[k].eval()
+        self.snr_db = float(self.cfg.snr_db[k] if snr_db is None else snr_db)
+        self.link = system.device_link(k, self.snr_db).eval()
+        self.offer_every = int(offer_every)
+        torch.manual_seed(seed * 1009 + k)  # this process's channel-noise draws
+        state = {n: t.detach().clone() for n, t in self.compressor.state_dict().items()}
+        self.vm = VersionManager(device_party(k), key, {n: tuple(t.shape) for n, t in state.items()}, rejects,
+                                 initial_state=state, on_activate=self._load)
+        self.frames = 0
+        self.offers = 0
+        self.last_frame: int | None = None
+
+    def _load(self, version: int, state: dict) -> None:
+        self.compressor.load_state_dict(state)
+
+    @torch.inference_mode()
+    def encode_view(self, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """uint8 [3, v, v] view -> (f [a_in], z_hat [a_out]) with the active compressor."""
+        f = self.extractor(preprocess(view.unsqueeze(0)))  # [1, a_in]
+        z = self.compressor(f)  # [1, a_out], unit power (tanh-bounded for digital)
+        z_hat = self.link(z.unsqueeze(1))[:, 0]  # the one-device link expects [B, 1, a]
+        return f[0], z_hat[0]
+
+    def process(self, frame: int, view: torch.Tensor, label: int | None = None,
+                t_capture: float | None = None) -> tuple[bytes, bytes | None]:
+        """One frame: (features envelope, offer envelope or None)."""
+        t_capture = time.time() if t_capture is None else t_capture
+        self.vm.advance(frame)  # switch exactly at the commit's frame
+        version = self.vm.active
+        f, z_hat = self.encode_view(view)
+        feat = encode("features", frame=int(frame), device=self.k, version=version, t_capture=t_capture,
+                      t_send=time.time(), z=z_hat.float().contiguous().numpy(),
+                      label=None if label is None else int(label))
+        offer = None
+        if self.offer_every > 0 and frame % self.offer_every == 0:
+            offer = encode("offer", frame=int(frame), device=self.k, version=version,
+                           f=f.half().contiguous().numpy(), t=time.time())
+            self.offers += 1
+        self.frames += 1
+        self.last_frame = frame
+        return feat, offer
+
+    def status(self) -> dict[str, Any]:
+        s = self.vm.status()
+        s.update(frame=self.last_frame, counters={"frames": self.frames, "offers": self.offers})
+        s["info"] = {"snr_db": self.snr_db, "channel": self.cfg.channel}
+        return s

@@ -1,0 +1,328 @@
+"""Plumbing shared by the emulator's processes (device, server, adapter, router, ``up``).
+
+* :class:`ProcessRuntime`: the life of one process: a stop event set by SIGTERM / SIGINT, a
+  watchdog that stops the process when its parent (``--parent-pid``) is gone, the Zenoh
+  session (closed on the way out), the process's liveliness token (a Python reference is kept:
+  a collected token is undeclared), its status messages and its stats file.
+* Status messages: besides the key space of :mod:`edge_emulator.transport.keys`, every process
+  publishes ``edge/<sys>/status/<role>/<id>`` (kind ``status``, twice a second and on every
+  change): its state, active / staged model version, last frame, counters and refusals. The
+  adaptation service reads them as the rollout's acknowledgements; ``up`` for its live table.
+* :class:`FrameClock`: frame ids come from a clock shared by all parties: frame ``n`` is
+  captured at ``t0 + n / fps`` (unix time; hosts need synchronised clocks, e.g. NTP), so every
+  device numbers the same scene with the same id without talking to the others, and a device
+  that restarts rejoins at the current frame.
+* :func:`commit_signature`: the rollout commit is signed like the weight bundles (HMAC-SHA256).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import logging
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from ..transport import DictOf, KeySpace, Opt, RejectCounter, WireError, register_schema
+
+log = logging.getLogger(__name__)
+
+# --------------------------------------------------------------------------- extra schemas
+register_schema("status", {
+    "role": str,
+    "id": str,
+    "t": float,
+    "pid": int,
+    "state": str,
+    "version": int,  # active model version
+    "staged": Opt(int),  # highest verified, not yet active version
+    "staged_sha": Opt(str),
+    "frame": Opt(int),  # last frame produced / seen
+    "fps": Opt(float),
+    "counters": Opt(DictOf(int), {}),
+    "rejected": Opt(DictOf(int), {}),
+    "switched_at": Opt(float),  # unix time this party activated `version`
+    "info": Opt(dict, {}),
+})
+# the commit's signature (HMAC over its canonical JSON), a field the base schema lets through
+register_schema("commit", {"sig": Opt(bytes)})
+register_schema("prediction", {"transport_ms": Opt(float), "mismatched": Opt(bool)})
+
+ROLE_ORDER = ("router", "server", "adapter", "device")
+
+
+def status_key(ks: KeySpace, role: str, pid: str) -> str:
+    return f"{ks.prefix}/status/{role}/{pid}"
+
+
+def status_all(ks: KeySpace) -> str:
+    return f"{ks.prefix}/status/*/*"
+
+
+def rollout_all(ks: KeySpace) -> str:
+    return f"{ks.prefix}/rollout/**"
+
+
+# --------------------------------------------------------------------------- signing
+def _commit_doc(version: int, switch_frame: int, sha256: dict[str, str]) -> bytes:
+    return json.dumps({"version": version, "switch_frame": switch_frame, "sha256": sha256},
+                      sort_keys=True, separators=(",", ":")).encode()
+
+
+def commit_signature(key: bytes, version: int, switch_frame: int, sha256: dict[str, str]) -> bytes:
+    return hmac.new(key, b"edge-emulator/commit/v1\x00" + _commit_doc(version, switch_frame, sha256),
+                    hashlib.sha256).digest()
+
+
+def check_commit(msg: dict[str, Any], key: bytes) -> None:
+    """Raise WireError unless the decoded commit carries a valid signature."""
+    sig = msg.get("sig")
+    if not isinstance(sig, (bytes, bytearray)):
+        raise WireError("no_signature", "commit is not signed")
+    if msg["version"] < 0 or msg["switch_frame"] < 0:
+        raise WireError("bad_commit", "negative version or switch frame")
+    good = commit_signature(key, msg["version"], msg["switch_frame"], dict(msg["sha256"]))
+    if not hmac.compare_digest(good, bytes(sig)):
+        raise WireError("bad_signature", "commit HMAC mismatch: wrong key or tampered commit")
+
+
+def finite(x: float, what: str) -> float:
+    if not math.isfinite(x):
+        raise WireError("non_finite", f"{what} is not finite")
+    return x
+
+
+# --------------------------------------------------------------------------- frame clock
+@dataclass(frozen=True)
+class FrameClock:
+    """Frame ``n`` is captured at ``t0 + n / fps`` (unix seconds)."""
+
+    fps: float
+    t0: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.fps > 0 and math.isfinite(self.fps)):
+            raise ValueError(f"fps must be > 0, got {self.fps}")
+
+    def frame_at(self, t: float) -> int:
+        return int(math.floor((t - self.t0) * self.fps))
+
+    def time_of(self, frame: int) -> float:
+        return self.t0 + frame / self.fps
+
+    def now_frame(self) -> int:
+        return self.frame_at(time.time())
+
+
+# --------------------------------------------------------------------------- ranges
+class FrameRanges:
+    """A set of frame ids kept as sorted, merged [start, end] ranges (compact for streams)."""
+
+    def __init__(self, ranges: list[list[int]] | None = None) -> None:
+        self.ranges: list[list[int]] = []
+        for a, b in ranges or []:
+            self.add_range(int(a), int(b))
+
+    def add(self, f: int) -> None:
+        r = self.ranges
+        if r and r[-1][1] + 1 == f:
+            r[-1][1] = f
+        elif r and r[-1][0] <= f <= r[-1][1]:
+            return
+        elif not r or f > r[-1][1]:
+            r.append([f, f])
+        else:
+            self.add_range(f, f)
+
+    def add_range(self, a: int, b: int) -> None:
+        out, placed = [], False
+        for x, y in self.ranges:
+            if y + 1 < a:
+                out.append([x, y])
+            elif b + 1 < x:
+                if not placed:
+                    out.append([a, b])
+                    placed = True
+                out.append([x, y])
+            else:
+                a, b = min(a, x), max(b, y)
+        if not placed:
+            out.append([a, b])
+        out.sort()
+        self.ranges = out
+
+    def __len__(self) -> int:
+        return sum(b - a + 1 for a, b in self.ranges)
+
+    def __contains__(self, f: int) -> bool:
+        return any(a <= f <= b for a, b in self.ranges)
+
+    def union(self, other: "FrameRanges") -> "FrameRanges":
+        out = FrameRanges(self.ranges)
+        for a, b in other.ranges:
+            out.add_range(a, b)
+        return out
+
+    def to_list(self) -> list[list[int]]:
+        return [list(r) for r in self.ranges]
+
+
+# --------------------------------------------------------------------------- runtime
+def write_json_atomic(path: Path, obj: Any) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    os.replace(tmp, path)
+
+
+class ProcessRuntime:
+    """Signals, parent watchdog, session, liveliness token, status and stats of one process."""
+
+    def __init__(self, role: str, pid: str, ks: KeySpace, *, parent_pid: int | None = None,
+                 stats_path: Path | None = None, status_period: float = 0.5) -> None:
+        self.role, self.id, self.ks = role, str(pid), ks
+        self.stop = threading.Event()
+        self.rejects = RejectCounter()
+        self.session = None
+        self._token = None  # keep a reference: a collected token is undeclared
+        self._status_pub = None
+        self.stats_path = Path(stats_path) if stats_path else None
+        self.status_period = status_period
+        self.parent_pid = parent_pid
+        self.status_fn: Callable[[], dict[str, Any]] | None = None
+        self.stats_fn: Callable[[], dict[str, Any]] | None = None
+        self._last_status = 0.0
+        self._last_stats = 0.0
+        self._status_lock = threading.Lock()
+        self._status_wanted = False
+
+    # -- signals and parent ----------------------------------------------------------------
+    def install_signals(self) -> None:
+        def handler(signum, frame):  # noqa: ARG001
+            log.info("%s/%s: signal %s, stopping", self.role, self.id, signum)
+            self.stop.set()
+
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+        if self.parent_pid:
+            threading.Thread(target=self._watch_parent, name="parent-watchdog", daemon=True).start()
+
+    def _watch_parent(self) -> None:
+        while not self.stop.wait(0.5):
+            try:
+                os.kill(self.parent_pid, 0)
+                gone = os.getppid() != self.parent_pid and os.getppid() == 1
+            except ProcessLookupError:
+                gone = True
+            except PermissionError:
+                gone = False
+            if gone:
+                log.warning("%s/%s: parent %s is gone, stopping", self.role, self.id, self.parent_pid)
+                self.stop.set()
+                return
+
+    # -- zenoh -----------------------------------------------------------------------------
+    def open(self, zcfg) -> Any:
+        from ..transport import open_session
+
+        self.session = open_session(zcfg)
+        self._status_pub = self.session.declare_publisher(status_key(self.ks, self.role, self.id))
+        return self.session
+
+    def declare_alive(self) -> None:
+        self._token = self.session.liveliness().declare_token(self.ks.alive(self.role, self.id))
+
+    def close(self) -> None:
+        try:
+            self.publish_status(force=True)
+        except Exception:  # noqa: BLE001
+            pass
+        self.write_stats(force=True)
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+            self._token = None
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self.session = None
+
+    # -- status and stats ------------------------------------------------------------------
+    def publish_status(self, force: bool = False) -> None:
+        now = time.time()
+        if self.session is None or self.status_fn is None:
+            return
+        if not force and now - self._last_status < self.status_period:
+            return
+        with self._status_lock:
+            self._last_status = now
+            body = dict(self.status_fn())
+            body.setdefault("state", "running")
+            body.setdefault("version", 0)
+            body["rejected"] = self.rejects.snapshot()
+            from ..transport import encode
+
+            payload = encode("status", role=self.role, id=self.id, t=now, pid=os.getpid(), **body)
+            try:
+                import zenoh
+
+                self._status_pub.put(payload, congestion_control=zenoh.CongestionControl.BLOCK) if force else \
+                    self._status_pub.put(payload)
+            except Exception as exc:  # noqa: BLE001 - session closing
+                log.debug("status put failed: %s", exc)
+
+    def write_stats(self, force: bool = False) -> None:
+        if self.stats_path is None or self.stats_fn is None:
+            return
+        now = time.time()
+        if not force and now - self._last_stats < 1.0:
+            return
+        self._last_stats = now
+        try:
+            body = dict(self.stats_fn())
+            body.update(role=self.role, id=self.id, pid=os.getpid(), t=now, rejected=self.rejects.snapshot())
+            write_json_atomic(self.stats_path, body)
+        except Exception as exc:  # noqa: BLE001
+            log.warning("cannot write stats %s: %s", self.stats_path, exc)
+
+    def request_status(self) -> None:
+        """Ask for a status message at the next tick (safe from zenoh callback threads)."""
+        self._status_wanted = True
+
+    def tick(self) -> None:
+        if self._status_wanted:
+            self._status_wanted = False
+            self.publish_status(force=True)
+        self.publish_status()
+        self.write_stats()
+
+
+def setup_process_logging(role: str, pid: str, verbose: bool = False) -> None:
+    import sys
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, stream=sys.stderr,
+                        format=f"%(asctime)s {role}/{pid} %(levelname)s %(name)s: %(message)s", force=True)
+
+
+def limit_threads(n: int | None = None) -> None:
+    """One compute thread per process unless told otherwise (the devices share few cores)."""
+    import torch
+
+    n = n or int(os.environ.get("EDGE_EMU_THREADS", "0") or 0) or 1
+    torch.set_num_threads(n)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:
+        pass

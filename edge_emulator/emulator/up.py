@@ -1,0 +1,387 @@
+"""`edge-emu up`: the whole emulated system on this machine, as separate OS processes.
+
+1. a source model (trained first on the built-in data when no checkpoint is given);
+2. the router, the edge server, the adaptation service and K devices, each its own process
+   (and process group) talking over Zenoh on 127.0.0.1, with a fresh random signing key;
+3. streaming of the target domain at ``fps``; the adaptation service collects the devices'
+   unlabeled features, runs DASEIN after ``adapt_after`` samples and rolls the new version
+   out live; a live table shows the stream;
+4. after ``duration`` seconds (or ``after_redeploy`` seconds after the redeploy) the devices
+   stop, the server finishes the last frames, everything stops, and the report is written.
+
+Ctrl-C / SIGTERM stop every child (SIGTERM to its group, then SIGKILL), none is left behind.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..transport import KeySpace, ZenohConfig, free_port, open_session
+from .common import FrameRanges, write_json_atomic
+from .procs import Child, child_env, wait_port
+
+log = logging.getLogger(__name__)
+
+#: the demo's harsher target links: the source model was trained at SOURCE_SNR on clean links
+DEFAULT_SOURCE_SNR = 10.0
+DEFAULT_TARGET_SNR = "2,0,-2,0"
+
+
+@dataclass
+class UpOptions:
+    devices: int = 4
+    data: str | None = None
+    source: str | None = None
+    target: str | None = None
+    checkpoint: Path | None = None
+    fps: float = 4.0
+    duration: float = 120.0
+    adapt_after: int = 120
+    report: Path | None = None
+    out: Path = Path("runs/up")
+    snr: str | None = DEFAULT_TARGET_SNR  # the devices' actual links (None: the checkpoint's SNR)
+    snr_target: str | None = None  # DASEIN step-2 SNR override (None: the server's estimate)
+    after_redeploy: float | None = None  # stop this long after the redeploy (None: run the duration)
+    # source training when no checkpoint is given (fast CPU settings)
+    backbone: str = "resnet18"
+    epochs: int = 30
+    source_snr: float = DEFAULT_SOURCE_SNR
+    cr: float = 0.1
+    builtin_per_class: int = 40
+    max_per_class: int | None = None
+    # adaptation
+    adapt_epochs: int = 30
+    finetune_epochs: int = 10
+    # processes
+    deadline_ms: float = 500.0
+    offer_every: int = 1
+    window: int = 100
+    system: str = "default"
+    port: int | None = None
+    startup_timeout: float = 240.0
+    live: bool | None = None  # None: a live table when stdout is a terminal
+    seed: int = 0
+    verbose: bool = False
+    extra_device_args: list[str] = field(default_factory=list)
+
+
+class Stopped(Exception):
+    pass
+
+
+def _train_source(o: UpOptions, out: Path, say) -> Path:
+    from ..config import TrainConfig
+    from ..training.run import run_train
+
+    say(f"no checkpoint given: training a source model ({o.backbone}, random init, {o.epochs} epochs, "
+        f"SNR {o.source_snr:g} dB) on {'the built-in data' if o.data is None else o.data} ...")
+    t0 = time.perf_counter()
+    m = run_train(data=o.data, source=o.source, out=out, backbone=o.backbone, weights="none", cr=o.cr,
+                  snr_db=[o.source_snr] * o.devices, num_devices=o.devices,
+                  train_cfg=TrainConfig(epochs=o.epochs, seed=o.seed), max_per_class=o.max_per_class,
+                  builtin_per_class=o.builtin_per_class, show_progress=False)
+    tgt = ", ".join(f"{d} {a:.1%}" for d, a in m["target_accuracy"].items())
+    say(f"source model: {m['source']} {m['source_accuracy']:.1%} (held out); other domains at {o.source_snr:g} dB: "
+        f"{tgt} ({time.perf_counter() - t0:.0f} s)")
+    return out
+
+
+def _live_table(snap: dict, K: int, elapsed: float, o: UpOptions, link_snr: list[float] | None):
+    from rich.table import Table
+
+    t = Table(title=f"edge-emu up: {K} devices, {o.fps:g} fps, {elapsed:.0f}/{o.duration:.0f} s", expand=False)
+    for c in ("frames", "frames/s", "latency p50 / p99 ms", f"accuracy (last {o.window})", "version",
+              "devices up", "SNR est. dB", "adaptation"):
+        t.add_column(c)
+    lat = "-" if snap["latency_p50"] is None else f"{snap['latency_p50']:.1f} / {snap['latency_p99']:.1f}"
+    acc = "-" if snap["accuracy"] is None else f"{snap['accuracy']:.1%}"
+    snr = "-" if not snap["snr"] else " ".join("-" if s is None else f"{s:.1f}" for s in snap["snr"])
+    if link_snr:
+        snr += f" (set {' '.join(f'{s:g}' for s in link_snr)})"
+    a = snap["adapter"]
+    ad = "-" if not a else f"{a['state']} {a.get('detail') or ''}" + (
+        f" {a['progress']:.0%}" if a["state"] == "training" and a.get("progress") is not None else "")
+    t.add_row(str(snap["frames"]), f"{snap['fps']:.1f}", lat, acc, str(snap["version"]),
+              f"{len(snap['devices_up'])}/{K}" + (" +server" if snap["server_up"] else ""), snr, ad)
+    return t
+
+
+def _line(snap: dict, K: int, elapsed: float) -> str:
+    acc = "-" if snap["accuracy"] is None else f"{snap['accuracy']:.1%}"
+    lat = "-" if snap["latency_p50"] is None else f"{snap['latency_p50']:.0f}/{snap['latency_p99']:.0f} ms"
+    a = snap["adapter"]
+    snr = "-" if not snap["snr"] else ",".join("-" if s is None else f"{s:.1f}" for s in snap["snr"])
+    return (f"[{elapsed:5.0f} s] frames {snap['frames']} ({snap['fps']:.1f}/s) latency {lat} acc {acc} "
+            f"v{snap['version']} devices {len(snap['devices_up'])}/{K} snr {snr} "
+            f"adapter {a['state'] + ' ' + (a.get('detail') or '') if a else '-'}")
+
+
+def run_up(o: UpOptions, say=print) -> dict[str, Any]:
+    from ..checkpoint import read_config
+    from ..config import parse_snr
+    from .monitor import Monitor
+
+    if o.devices < 1:
+        raise ValueError(f"--devices must be >= 1, got {o.devices}")
+    if not o.fps > 0:
+        raise ValueError(f"--fps must be > 0, got {o.fps}")
+    if o.duration <= 0:
+        raise ValueError(f"--duration must be > 0, got {o.duration}")
+    if o.adapt_after < 1:
+        raise ValueError(f"--adapt-after must be >= 1, got {o.adapt_after}")
+    out = Path(o.out)
+    out.mkdir(parents=True, exist_ok=True)
+    logs, stats_dir, state_dir = out / "logs", out / "stats", out / "adapter-state"
+    for d in (logs, stats_dir, state_dir):  # a new run starts fresh
+        shutil.rmtree(d, ignore_errors=True)
+        d.mkdir(parents=True)
+
+    stop_sig: list[int] = []
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        stop_sig.append(signum)
+        raise Stopped()
+
+    old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    children: list[Child] = []
+    session = monitor = None
+    t_start = time.time()
+    try:
+        ckpt = Path(o.checkpoint) if o.checkpoint else _train_source(o, out / "source", say)
+        meta = read_config(ckpt)
+        K = int(meta["system"]["num_devices"])
+        if K != o.devices:
+            raise ValueError(f"the checkpoint has {K} devices, --devices is {o.devices}")
+        link_snr = parse_snr(o.snr, K) if o.snr else list(meta["system"]["snr_db"])
+        snr_target = parse_snr(o.snr_target, K) if o.snr_target else None
+        from ..transport.session import parse_endpoint  # noqa: F401  (validates below)
+
+        port = o.port or free_port()
+        ep = f"tcp/127.0.0.1:{port}"
+        key_hex = os.urandom(32).hex()
+        env = child_env(key_hex)
+        ks = KeySpace(o.system)
+        common = ["--connect", ep, "--system", o.system] + (["-v"] if o.verbose else [])
+        t0 = float(int(time.time()))
+        data_args = ["--data", o.data] if o.data else []
+
+        def spawn(name: str, args: list[str]) -> Child:
+            c = Child(name, args, logs / f"{name}.log", env).start()
+            children.append(c)
+            return c
+
+        router = spawn("router", ["router", "--listen", ep, "--system", o.system])
+        if not wait_port("127.0.0.1", port, 30, router.alive):
+            raise RuntimeError(f"the router did not come up on {ep}:\n{router.tail()}")
+        session = open_session(ZenohConfig(connect=[ep]))
+        monitor = Monitor(session, ks, K, o.window)
+        spawn("server", ["server", "--checkpoint", str(ckpt), "--deadline-ms", str(o.deadline_ms),
+                         "--stats", str(stats_dir / "server.json"), *common])
+        ad_args = ["adapter", "--checkpoint", str(ckpt), "--state-dir", str(state_dir),
+                   "--adapt-after", str(o.adapt_after), "--epochs", str(o.adapt_epochs),
+                   "--finetune-epochs", str(o.finetune_epochs), "--seed", str(o.seed),
+                   "--stats", str(stats_dir / "adapter.json"), *data_args, *common]
+        if snr_target:
+            ad_args += ["--snr-target", ",".join(f"{s:g}" for s in snr_target)]
+        spawn("adapter", ad_args)
+        for k in range(K):
+            args = ["device", "--checkpoint", str(ckpt), "--index", str(k), "--fps", str(o.fps), "--t0", str(t0),
+                    "--snr", f"{link_snr[k]:g}", "--offer-every", str(o.offer_every), "--seed", str(o.seed),
+                    "--stats", str(stats_dir / f"device-{k}.json"), *data_args, *common]
+            if o.target:
+                args += ["--domain", o.target]
+            if o.max_per_class:
+                args += ["--max-per-class", str(o.max_per_class)]
+            if o.data is None:
+                args += ["--builtin-per-class", str(o.builtin_per_class)]
+            spawn(f"device-{k}", args + list(o.extra_device_args))
+
+        say(f"started router ({ep}), server, adapter and {K} devices; waiting for them to come up ...")
+        t_wait = time.monotonic()
+        while True:
+            for c in children:
+                if not c.alive():
+                    raise RuntimeError(f"{c.name} exited with status {c.returncode()} during start-up:\n{c.tail()}")
+            snap = monitor.snapshot()
+            if len(snap["devices_up"]) == K and snap["server_up"] and monitor.alive.ids("adapter"):
+                break
+            if time.monotonic() - t_wait > o.startup_timeout:
+                raise RuntimeError(f"processes not up after {o.startup_timeout:.0f} s "
+                                   f"(devices up: {snap['devices_up']}, server: {snap['server_up']})")
+            time.sleep(0.2)
+        say(f"all {K + 3} processes up after {time.monotonic() - t_wait:.1f} s; streaming the target domain")
+
+        live = o.live if o.live is not None else os.isatty(1)
+        t_stream = time.time()
+        redeployed_at = None
+        crashed: dict[str, int] = {}
+        last_line = 0.0
+        live_ctx = None
+        if live:
+            from rich.live import Live
+
+            live_ctx = Live(_live_table(monitor.snapshot(), K, 0, o, link_snr), refresh_per_second=2)
+            live_ctx.__enter__()
+        try:
+            while True:
+                elapsed = time.time() - t_stream
+                snap = monitor.snapshot()
+                if live_ctx is not None:
+                    live_ctx.update(_live_table(snap, K, elapsed, o, link_snr))
+                elif time.time() - last_line >= 5.0:
+                    last_line = time.time()
+                    say(_line(snap, K, elapsed))
+                a = snap["adapter"]
+                if redeployed_at is None and a and a["state"] == "committed":
+                    redeployed_at = time.time()
+                    if live_ctx is None:
+                        say(f"redeployed: version {a['version']} live on every party")
+                for c in children:
+                    if not c.alive() and c.name not in crashed:
+                        crashed[c.name] = c.returncode()
+                        say(f"warning: {c.name} exited with status {c.returncode()}:\n{c.tail(5)}")
+                if elapsed >= o.duration:
+                    break
+                if o.after_redeploy is not None and redeployed_at is not None and \
+                        time.time() - redeployed_at >= o.after_redeploy:
+                    break
+                time.sleep(0.25)
+        finally:
+            if live_ctx is not None:
+                live_ctx.__exit__(None, None, None)
+        t_stream_end = time.time()
+        # orderly shutdown: devices first, then let the server finish every frame sent
+        devs = [c for c in children if c.name.startswith("device-")]
+        for c in devs:
+            c.signal(signal.SIGTERM)
+        for c in devs:
+            c.stop(15)
+        sent = _sent_union(stats_dir, K)
+        deadline = time.monotonic() + o.deadline_ms / 1000.0 + 5.0
+        while time.monotonic() < deadline:
+            if not (set(_iter_frames(sent)) - monitor.predicted()):
+                break
+            time.sleep(0.1)
+        for name in ("server", "adapter"):
+            for c in children:
+                if c.name == name:
+                    c.stop(15)
+        report = _report(o, ckpt, meta, monitor, stats_dir, K, link_snr, t_start, t_stream, t_stream_end, crashed)
+        for c in children:
+            if c.name == "router":
+                c.stop(10)
+    except Stopped:
+        say(f"stopping (signal {stop_sig[-1] if stop_sig else '?'}) ...")
+        report = None
+    finally:
+        for c in children:
+            if c.alive():
+                c.signal(signal.SIGTERM)
+        for c in children:
+            c.stop(10)
+        if monitor is not None:
+            monitor.close()
+        if session is not None:
+            try:
+                session.close()
+            except Exception:  # noqa: BLE001
+                pass
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
+    if report is None:
+        raise KeyboardInterrupt
+    path = Path(o.report) if o.report else out / "report.json"
+    write_json_atomic(path, report)
+    report["report_path"] = str(path)
+    return report
+
+
+def _iter_frames(r: FrameRanges):
+    for a, b in r.ranges:
+        yield from range(a, b + 1)
+
+
+def _read(p: Path) -> dict:
+    try:
+        return json.loads(p.read_text())
+    except Exception:  # noqa: BLE001
+        return {}
+
+
+def _sent_union(stats_dir: Path, K: int) -> FrameRanges:
+    u = FrameRanges()
+    for k in range(K):
+        u = u.union(FrameRanges(_read(stats_dir / f"device-{k}.json").get("sent_ranges", [])))
+    return u
+
+
+def _report(o: UpOptions, ckpt: Path, meta: dict, monitor, stats_dir: Path, K: int, link_snr, t_start: float,
+            t_stream: float, t_stream_end: float, crashed: dict) -> dict[str, Any]:
+    summ = monitor.summary()
+    dev = {k: _read(stats_dir / f"device-{k}.json") for k in range(K)}
+    server = _read(stats_dir / "server.json")
+    adapter = _read(stats_dir / "adapter.json")
+    sent = _sent_union(stats_dir, K)
+    predicted = monitor.predicted()
+    lost = [f for f in _iter_frames(sent) if f not in predicted]
+    versions = summ["versions"]
+    rollouts = {int(v): r for v, r in (adapter.get("rollouts") or {}).items()}
+    for v in versions:
+        r = rollouts.get(v["version"])
+        if r:
+            v.update({k: r.get(k) for k in ("switch_frame", "trained_at", "committed_at", "switched_at",
+                                            "redeploy_seconds")})
+            v["adaptation"] = r.get("history")
+    final = versions[-1] if versions else None
+    before = next((v for v in versions if v["version"] == 0), None)
+    last_rollout = rollouts[max(rollouts)] if rollouts else None
+    rejected = {"monitor": monitor.rejects.snapshot()}
+    for name, st in [("server", server), ("adapter", adapter)] + [(f"device/{k}", dev[k]) for k in range(K)]:
+        if st.get("rejected"):
+            rejected[name] = st["rejected"]
+    m_source = _read(Path(ckpt) / "metrics.json")
+    server_mism = (server.get("counters") or {}).get("mismatched", 0)
+    return {
+        "devices": K,
+        "frames_sent": {str(k): dev[k].get("frames_sent", 0) for k in range(K)},
+        "frames_decoded": summ["frames_decoded"],
+        "frames_incomplete": summ["frames_incomplete"],
+        "frames_lost": len(lost),
+        "mismatched_version_frames": max(summ["mismatched_version_frames"], server_mism),
+        "versions": versions,
+        "accuracy_before": before["accuracy"] if before else None,
+        "accuracy_after": final["accuracy"] if final and final["version"] > 0 else None,
+        "accuracy_before_complete_frames": before["accuracy_complete"] if before else None,
+        "accuracy_after_complete_frames": final["accuracy_complete"] if final and final["version"] > 0 else None,
+        "redeploy_seconds": last_rollout.get("redeploy_seconds") if last_rollout else None,
+        "latency_ms_p50": summ["latency_ms_p50"],
+        "latency_ms_p99": summ["latency_ms_p99"],
+        "transport_ms_p50": summ["transport_ms_p50"],
+        "transport_ms_p99": summ["transport_ms_p99"],
+        "throughput_fps": summ["throughput_fps"],
+        "rejected_messages": {"total": sum(sum(v.values()) for v in rejected.values()), "by_process": rejected},
+        "frames_skipped": {str(k): dev[k].get("skipped", 0) for k in range(K)},
+        "offers_collected": adapter.get("offers"), "target_samples": adapter.get("samples"),
+        "adapt_after": o.adapt_after,
+        "link_snr_db": link_snr,
+        "snr_estimate_db": server.get("snr_db"),
+        "source_snr_db": meta["system"]["snr_db"],
+        "fps": o.fps,
+        "stream_seconds": t_stream_end - t_stream,
+        "wall_seconds": time.time() - t_start,
+        "checkpoint": str(ckpt),
+        "backbone": meta["system"]["backbone"],
+        "source_domain": meta.get("source"),
+        "target_domain": dev[0].get("domain"),
+        "source_model": {k: m_source.get(k) for k in ("source_accuracy", "target_accuracy", "train_seconds")} if m_source else None,
+        "crashed": crashed,
+        "duplicate_predictions": summ["duplicate_predictions"],
+    }

@@ -1,0 +1,195 @@
+"""What every experiment shares: a resumable result store, the data, training and evaluating one model.
+
+Resumability: each unit of work (a task, method, seed, channel, ...) is saved as its own JSON
+file under ``OUT/results/`` the moment it finishes and is skipped when the experiment is run
+again, so an interrupted table continues where it stopped. Models that later steps reuse (the
+DASEIN-S1 teacher of the SNR sweep, the models plotted) are saved under ``OUT/models/``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from ..adapt import METHODS, AdaptConfig
+from ..adapt.data import unlabeled
+from ..adapt.run import evaluate_logits, make_target_evaluator
+from ..config import SystemConfig, write_json
+from ..models import EdgeInferenceSystem
+from ..models.extractor import FEATURE_DIMS
+
+log = logging.getLogger(__name__)
+
+PACS_DOMAINS = ("art_painting", "cartoon", "photo", "sketch")
+
+
+class ResultStore:
+    def __init__(self, out: Path) -> None:
+        self.out = Path(out)
+        self.dir = self.out / "results"
+        self.models = self.out / "models"
+
+    def _path(self, key: str) -> Path:
+        return self.dir / (key.replace("/", "__") + ".json")
+
+    def get(self, key: str) -> dict | None:
+        p = self._path(key)
+        if not p.is_file():
+            return None
+        try:
+            return json.loads(p.read_text())
+        except Exception:
+            return None
+
+    def put(self, key: str, value: dict) -> dict:
+        write_json(self._path(key), {"key": key, **value})
+        return value
+
+    def all(self) -> list[dict]:
+        if not self.dir.is_dir():
+            return []
+        return [json.loads(p.read_text()) for p in sorted(self.dir.glob("*.json"))]
+
+    def save_model(self, key: str, system: EdgeInferenceSystem) -> None:
+        from safetensors.torch import save_file
+
+        self.models.mkdir(parents=True, exist_ok=True)
+        name = key.replace("/", "__")
+        save_file({k: v.detach().cpu().contiguous() for k, v in system.head_state_dict().items()},
+                  str(self.models / f"{name}.safetensors"))
+        write_json(self.models / f"{name}.json", system.cfg.to_dict())
+
+    def load_model(self, key: str) -> EdgeInferenceSystem | None:
+        from safetensors.torch import load_file
+
+        name = key.replace("/", "__")
+        w, c = self.models / f"{name}.safetensors", self.models / f"{name}.json"
+        if not (w.is_file() and c.is_file()):
+            return None
+        system = EdgeInferenceSystem(SystemConfig.from_dict(json.loads(c.read_text())))
+        system.load_state_dict(load_file(str(w)), strict=False)
+        return system.eval()
+
+
+def machine_info() -> dict[str, Any]:
+    try:
+        cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), "")
+    except OSError:
+        cpu = platform.processor()
+    return {"cpu": cpu, "cores": torch.get_num_threads(), "gpu": torch.cuda.is_available(),
+            "torch": torch.__version__, "python": sys.version.split()[0], "platform": platform.platform()}
+
+
+def load_domains(data: str | None, domains: Sequence[str] | None, *, backbone: str, weights: str,
+                 cache_dir: Path | None = None, max_per_class: int | None = None, num_devices: int = 4,
+                 device: str = "cpu", show_progress: bool | None = None):
+    """(folder, {domain: FeatureSet}) from the feature cache (extracted once if absent)."""
+    from ..pipeline import build_system, domain_features, make_extractor, open_dataset
+
+    folder = open_dataset(data)
+    domains = list(domains or folder.domains)
+    for d in domains:
+        if d not in folder.domains:
+            from ..data import DatasetError
+
+            raise DatasetError(f"unknown domain {d!r}; available: {', '.join(folder.domains)}")
+    ex = make_extractor(backbone, weights)
+    probe = build_system(folder, ex, backbone=backbone, weights=weights, cr=0.1, channel="analog",
+                         snr_db=[5.0] * num_devices, bits=2, num_devices=num_devices)
+    sets = domain_features(folder, domains, ex, probe.cfg, cache_dir=cache_dir, max_per_class=max_per_class,
+                           device=device, show_progress=show_progress)
+    return folder, sets, ex.identity
+
+
+def system_config(classes: list[str], *, backbone: str, weights: str, cr: float, channel: str, bits: int,
+                  snr_db: float | Sequence[float], num_devices: int = 4) -> SystemConfig:
+    snr = [float(snr_db)] * num_devices if isinstance(snr_db, (int, float)) else [float(s) for s in snr_db]
+    return SystemConfig(num_classes=len(classes), classes=list(classes), num_devices=num_devices, backbone=backbone,
+                        weights=weights, feature_dim=FEATURE_DIMS[backbone], cr=cr, channel=channel, snr_db=snr,
+                        bits=bits)
+
+
+def split(fs, seed: int):
+    from ..pipeline import split_source
+
+    return split_source(fs, 0.1, seed)
+
+
+def fit(method: str, system_cfg: SystemConfig, train, target, cfg: AdaptConfig, *, curves_target=None,
+        curve_snr=None, context: dict | None = None):
+    """Train ``method``; returns (system, history dict, seconds). Curves use ``curves_target`` labels only to report."""
+    ctx = dict(context or {})
+    if curves_target is not None and cfg.eval_every:
+        ctx["evaluate_target"] = make_target_evaluator(curves_target, curve_snr, cfg.seed, cfg.device)
+    t0 = time.perf_counter()
+    system, hist = METHODS[method](system_cfg, train, unlabeled(target), cfg, context=ctx)
+    return system, hist, time.perf_counter() - t0
+
+
+def accuracy_at(system, data, snr_db: Sequence[float] | float, seed: int, device: str = "cpu",
+                logits: torch.Tensor | None = None) -> tuple[float, np.ndarray]:
+    """Accuracy (0..1) and predictions of ``system`` on ``data`` deployed at ``snr_db``."""
+    if logits is None:
+        k = system.cfg.num_devices
+        snr = [float(snr_db)] * k if isinstance(snr_db, (int, float)) else list(snr_db)
+        logits, _ = evaluate_logits(system, data, snr, seed + 424242, device)
+    pred = logits.argmax(1)
+    return float((pred == data.y).float().mean()), pred.numpy()
+
+
+@torch.no_grad()
+def received_features(system, data, snr_db, seed: int, n_max: int = 700) -> tuple[np.ndarray, np.ndarray]:
+    """z_hat (flattened [N, K*a_out]) of a class-balanced subsample of ``data`` at ``snr_db`` (for t-SNE)."""
+    gen = torch.Generator().manual_seed(seed)
+    idx = torch.randperm(len(data), generator=gen)[:n_max].sort().values
+    x, y = data.x[idx], data.y[idx]
+    old = [float(v) for v in system.channel.snr_db.tolist()]
+    system.set_snr([float(snr_db)] * system.cfg.num_devices if isinstance(snr_db, (int, float)) else list(snr_db))
+    system.eval()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        _, z = system.forward_features(x, return_received=True)
+    system.set_snr(old)
+    return z.flatten(1).numpy(), y.numpy()
+
+
+def thin_history(hist: list[dict], keys=("stage", "epoch", "loss", "ce", "lmmd", "adv", "kd", "kd_kept",
+                                        "train_accuracy", "target_accuracy", "seconds")) -> list[dict]:
+    return [{k: r[k] for k in keys if k in r} for r in hist]
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    a = np.asarray(values, dtype=np.float64)
+    if not len(a):
+        return float("nan"), float("nan")
+    return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
+
+
+def fmt_pm(values: Sequence[float]) -> str:
+    if not values:
+        return "n/a"
+    m, s = mean_std(values)
+    return f"{100 * m:.2f} ± {100 * s:.2f}" if len(values) > 1 else f"{100 * m:.2f}"
+
+
+def command_line() -> str:
+    import shlex
+
+    return " ".join(shlex.quote(a) for a in ["edge-emu", *sys.argv[1:]]) if sys.argv and "edge-emu" in sys.argv[0] else " ".join(sys.argv)
+
+
+def log_line(out: Path, text: str) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "progress.log", "a") as fh:
+        fh.write(time.strftime("%H:%M:%S ") + text + "\n")
+    log.info(text)

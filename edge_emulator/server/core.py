@@ -1,0 +1,315 @@
+"""The edge server, without any networking (the process main wires it to Zenoh).
+
+* **Alignment.** Views are grouped by frame id. A frame is decoded as soon as every device
+  that is up (liveliness) has delivered its view, or when its deadline (``deadline_s`` after
+  its first view arrived) passes: then the missing views are zeroed and the frame is flagged
+  incomplete, never dropped. A view arriving after its frame was decoded is counted as late.
+* **Versions.** A frame's version comes from the committed rollout schedule (frames before the
+  switch frame: the old version; from it on: the new one). A frame is decoded only with the
+  decoder of its version; a view made by another encoder version is zeroed (the frame counts as
+  mismatched), never decoded across versions. Old decoders are kept until no open frame needs
+  them.
+* **SNR.** Each device's link SNR is estimated from the received power: the compressor sends
+  unit average power per sample, so ``E|z_hat|^2 = 1 + sigma^2`` and
+  ``SNR_est = -10 log10(P_rx - 1)``. ``P_rx`` is a trimmed mean of the per-view powers over a
+  sliding window (robust to outliers), the estimate capped at ``max_snr_db``. The digital link's
+  output is demodulated and de-quantised, so its power says nothing about the noise: no
+  estimate (None) there.
+* **Refusals** (counted by reason in ``rejects``): undecodable envelopes, ``unknown_device``,
+  ``device_mismatch`` (key and envelope disagree), ``wrong_shape``, ``non_finite``,
+  ``unknown_version``, ``duplicate_view``, ``implausible_frame``.
+
+The decoder runs in numpy (Linear -> ReLU -> Linear, the same arithmetic as ``Decoder``) and
+frames are decoded in batches per version, so the server's CPU per frame stays small.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..config import SystemConfig
+from ..emulator.versioning import VersionManager
+from ..transport import WireError, decode
+
+log = logging.getLogger(__name__)
+
+DECODER_PREFIX = "decoder."
+
+
+def decoder_arrays(state: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(W1^T, b1, W2^T, b2) float32 from a decoder state dict (``net.0.*``, ``net.2.*``)."""
+    def g(name: str) -> np.ndarray:
+        return state[name].detach().cpu().float().numpy()
+
+    return (np.ascontiguousarray(g("net.0.weight").T), g("net.0.bias"),
+            np.ascontiguousarray(g("net.2.weight").T), g("net.2.bias"))
+
+
+@dataclass
+class Slot:
+    frame: int
+    z: np.ndarray  # [K, a_out]
+    have: np.ndarray  # [K] bool
+    versions: list
+    t_first: float
+    t_capture: float = math.inf
+    transport: float = 0.0
+    label: int | None = None
+    n: int = 0
+
+
+@dataclass
+class SnrEstimator:
+    num_devices: int
+    window: int = 128
+    trim: float = 0.1
+    max_snr_db: float = 40.0
+    _p: list = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self._p = [deque(maxlen=self.window) for _ in range(self.num_devices)]
+
+    def add(self, k: int, p_rx: float) -> None:
+        self._p[k].append(p_rx)
+
+    def estimate(self, k: int) -> float | None:
+        w = self._p[k]
+        if len(w) < 4:
+            return None
+        a = np.sort(np.fromiter(w, dtype=np.float64))
+        cut = int(len(a) * self.trim)
+        p = float(a[cut:len(a) - cut].mean()) if len(a) - 2 * cut > 0 else float(a.mean())
+        excess = p - 1.0
+        if excess <= 10 ** (-self.max_snr_db / 10):
+            return self.max_snr_db
+        return float(min(self.max_snr_db, -10.0 * math.log10(excess)))
+
+    def all(self) -> list[float | None]:
+        return [self.estimate(k) for k in range(self.num_devices)]
+
+
+class ServerCore:
+    def __init__(self, cfg: SystemConfig, decoder_state: dict, *, key: bytes, rejects, deadline_s: float = 0.5,
+                 snr_window: int = 128, max_open: int = 4096, max_ahead: int = 100_000) -> None:
+        self.cfg = cfg
+        self.K, self.a_out, self.C = cfg.num_devices, cfg.a_out, cfg.num_classes
+        self.deadline_s = float(deadline_s)
+        self.rejects = rejects
+        self.max_open, self.max_ahead = int(max_open), int(max_ahead)
+        state = {n: t.detach().clone() for n, t in decoder_state.items()}
+        self.vm = VersionManager("server", key, {n: tuple(t.shape) for n, t in state.items()}, rejects,
+                                 initial_state=state)
+        self._np: dict[int, tuple] = {}
+        self.snr = SnrEstimator(self.K, snr_window) if cfg.channel == "analog" else None
+        self._cond = threading.Condition()
+        self.open: "OrderedDict[int, Slot]" = OrderedDict()
+        self.ready: deque[int] = deque()
+        self.alive: set[int] = set()
+        self._done: OrderedDict[int, None] = OrderedDict()  # recently decoded frames (bounded)
+        self._done_cap = 65536
+        self.max_frame: int | None = None
+        self.counters = {"views": 0, "decoded": 0, "incomplete": 0, "mismatched": 0, "late_views": 0}
+        self.last_decoded: int | None = None
+
+    # -- liveliness --------------------------------------------------------------------------
+    def set_alive(self, k: int, up: bool) -> None:
+        with self._cond:
+            (self.alive.add if up else self.alive.discard)(k)
+            # frames that were only waiting for a device that just went down are complete now
+            for f, s in self.open.items():
+                if f not in self.ready and self._complete(s):
+                    self.ready.append(f)
+            self._cond.notify()
+
+    def _expected(self) -> np.ndarray:
+        exp = np.zeros(self.K, dtype=bool)
+        if self.alive:
+            for k in self.alive:
+                if 0 <= k < self.K:
+                    exp[k] = True
+        else:
+            exp[:] = True
+        return exp
+
+    def _complete(self, s: Slot) -> bool:
+        return bool(np.all(s.have | ~self._expected())) and s.n > 0
+
+    # -- views -------------------------------------------------------------------------------
+    def on_features(self, payload: Any, key_device: int | None = None, t_recv: float | None = None) -> None:
+        """Validate one ``features`` envelope and file it; raises WireError on refusal."""
+        t_recv = time.time() if t_recv is None else t_recv
+        msg = decode(payload, "features")
+        k, frame, version = msg["device"], msg["frame"], msg["version"]
+        if not 0 <= k < self.K:
+            raise WireError("unknown_device", f"device {k} is not one of the {self.K} devices")
+        if key_device is not None and key_device != k:
+            raise WireError("device_mismatch", f"features of device {k} on device {key_device}'s key")
+        z = msg["z"]
+        if z.shape != (self.a_out,):
+            raise WireError("wrong_shape", f"z has shape {list(z.shape)}, expected [{self.a_out}]")
+        if not (np.isfinite(z).all() and math.isfinite(msg["t_capture"]) and math.isfinite(msg["t_send"])):
+            raise WireError("non_finite", "z or a timestamp is NaN / inf")
+        if frame < 0:
+            raise WireError("implausible_frame", f"negative frame id {frame}")
+        if not self.vm.known(version):
+            raise WireError("unknown_version", f"model version {version} is unknown here")
+        with self._cond:
+            if self.max_frame is not None and frame > self.max_frame + self.max_ahead:
+                raise WireError("implausible_frame", f"frame {frame} is far beyond the stream ({self.max_frame})")
+            if frame in self._done or (self._done and frame < next(iter(self._done))):
+                self.counters["late_views"] += 1
+                return
+            s = self.open.get(frame)
+            if s is None:
+                s = Slot(frame, np.zeros((self.K, self.a_out), np.float32), np.zeros(self.K, bool), [None] * self.K,
+                         t_recv)
+                self.open[frame] = s
+                if len(self.open) > self.max_open:  # bounded: the oldest goes out incomplete
+                    oldest = next(iter(self.open))
+                    if oldest not in self.ready:
+                        self.ready.append(oldest)
+            if s.have[k]:
+                raise WireError("duplicate_view", f"frame {frame} already has device {k}'s view")
+            s.z[k] = z
+            s.have[k] = True
+            s.versions[k] = version
+            s.n += 1
+            s.t_capture = min(s.t_capture, msg["t_capture"])
+            s.transport = max(s.transport, t_recv - msg["t_send"])
+            if msg.get("label") is not None and s.label is None:
+                s.label = int(msg["label"])
+            self.counters["views"] += 1
+            if self.max_frame is None or frame > self.max_frame:
+                self.max_frame = frame
+            if self.snr is not None:
+                self.snr.add(k, float(np.mean(z.astype(np.float64) ** 2)))
+            if self._complete(s):
+                self.ready.append(frame)
+                self._cond.notify()
+
+    # -- decoding ----------------------------------------------------------------------------
+    def next_deadline(self) -> float | None:
+        with self._cond:
+            for f, s in self.open.items():
+                return s.t_first + self.deadline_s
+        return None
+
+    def collect(self, timeout: float = 0.05, now: float | None = None) -> list[Slot]:
+        """Wait up to ``timeout`` for frames to decode; return them (complete or expired)."""
+        with self._cond:
+            if not self.ready:
+                nd = None
+                for s in self.open.values():
+                    nd = s.t_first + self.deadline_s
+                    break
+                wait = timeout if nd is None else max(0.0, min(timeout, nd - time.time()))
+                if wait > 0:
+                    self._cond.wait(wait)
+            now = time.time() if now is None else now
+            out_frames = []
+            seen = set()
+            while self.ready:
+                f = self.ready.popleft()
+                if f in self.open and f not in seen:
+                    seen.add(f)
+                    out_frames.append(f)
+            for f, s in self.open.items():  # insertion order ~ arrival order
+                if s.t_first + self.deadline_s <= now:
+                    if f not in seen:
+                        seen.add(f)
+                        out_frames.append(f)
+                else:
+                    break
+            slots = [self.open.pop(f) for f in out_frames]
+            for s in slots:
+                self._done[s.frame] = None
+            while len(self._done) > self._done_cap:
+                self._done.popitem(last=False)
+            oldest_open = min(self.open) if self.open else None
+        if oldest_open is not None or slots:
+            self.vm.prune(oldest_open if oldest_open is not None else (max(s.frame for s in slots) + 1))
+        return slots
+
+    def _decoder(self, version: int):
+        d = self._np.get(version)
+        if d is None:
+            state = self.vm.state_of(version)
+            if state is None:
+                return None
+            d = self._np[version] = decoder_arrays(state)
+            for v in [v for v in self._np if not self.vm.known(v)]:
+                del self._np[v]
+        return d
+
+    def decode(self, slots: list[Slot], now: float | None = None) -> list[dict[str, Any]]:
+        """Decode frames (each with the decoder of its own version); prediction dicts."""
+        if not slots:
+            return []
+        by_version: dict[int, list[Slot]] = {}
+        for s in slots:
+            by_version.setdefault(self.vm.version_for(s.frame), []).append(s)
+        out = []
+        for v, group in by_version.items():
+            dec = self._decoder(v)
+            if dec is None:  # cannot happen while prune keeps open frames' versions; count, do not guess
+                self.rejects.inc("no_decoder", len(group))
+                log.error("no decoder for version %d (%d frames)", v, len(group))
+                continue
+            w1, b1, w2, b2 = dec
+            z = np.stack([s.z for s in group])  # [B, K, a_out]
+            mism = np.zeros(len(group), bool)
+            for i, s in enumerate(group):
+                for k in range(self.K):
+                    if s.have[k] and s.versions[k] != v:
+                        z[i, k] = 0.0  # another encoder's features: never decoded with this decoder
+                        s.have[k] = False
+                        mism[i] = True
+            h = np.maximum(z.reshape(len(group), -1) @ w1 + b1, 0.0)
+            logits = h @ w2 + b2
+            logits -= logits.max(1, keepdims=True)
+            p = np.exp(logits)
+            p /= p.sum(1, keepdims=True)
+            t_dec = time.time() if now is None else now
+            for i, s in enumerate(group):
+                missing = [k for k in range(self.K) if not s.have[k]]
+                complete = not missing
+                out.append({"frame": s.frame, "version": v, "pred": int(p[i].argmax()),
+                            "probs": p[i].astype(np.float32), "complete": complete, "missing": missing,
+                            "latency_ms": (t_dec - s.t_capture) * 1000.0 if math.isfinite(s.t_capture) else 0.0,
+                            "t_decision": t_dec, "label": s.label, "transport_ms": s.transport * 1000.0,
+                            "mismatched": bool(mism[i])})
+                self.counters["decoded"] += 1
+                self.counters["incomplete"] += int(not complete)
+                self.counters["mismatched"] += int(mism[i])
+                self.last_decoded = s.frame if self.last_decoded is None else max(self.last_decoded, s.frame)
+            self.vm.advance(max(s.frame for s in group))
+        out.sort(key=lambda r: r["frame"])
+        return out
+
+    def drain(self) -> list[dict[str, Any]]:
+        """Decode every open frame now (shutdown)."""
+        with self._cond:
+            slots = [self.open.pop(f) for f in list(self.open)]
+            self.ready.clear()
+        return self.decode(slots)
+
+    def snr_estimates(self) -> list[float | None]:
+        if self.snr is None:
+            return [None] * self.K
+        with self._cond:
+            return self.snr.all()
+
+    def status(self) -> dict[str, Any]:
+        s = self.vm.status()
+        with self._cond:
+            s.update(frame=self.last_decoded, counters=dict(self.counters, open=len(self.open)))
+            s["info"] = {"alive": sorted(self.alive), "snr_db": self.snr.all() if self.snr else None}
+        return s

@@ -1,0 +1,116 @@
+"""`edge-emu server`: the edge server as its own process on the Zenoh network.
+
+Subscribes to ``device/*/features``, its bundles ``rollout/*/server`` and ``rollout/commit``;
+publishes ``server/predictions`` (one per frame) and ``server/snr`` (the link SNR estimates,
+once a second); declares ``alive/server/<id>`` and follows the devices' tokens (a device that is
+down is not waited for).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..transport import KeySpace, ZenohConfig, device_index, encode, load_key, safe_callback
+from ..emulator.common import ProcessRuntime, limit_threads
+from ..emulator.net import AliveTracker, block_publisher, fetch
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ServerOptions:
+    checkpoint: Path
+    connect: list[str]
+    system: str = "default"
+    id: str = "0"
+    key: str | None = None
+    deadline_ms: float = 500.0
+    snr_period: float = 1.0
+    parent_pid: int | None = None
+    stats: Path | None = None
+    insecure_dev_key: bool = False
+
+
+def run_server(o: ServerOptions) -> dict[str, Any]:
+    from ..checkpoint import load_checkpoint
+    from .core import ServerCore
+
+    ks = KeySpace(o.system)
+    rt = ProcessRuntime("server", o.id, ks, parent_pid=o.parent_pid, stats_path=o.stats)
+    rt.install_signals()
+    key = load_key(o.key, allow_insecure_default=o.insecure_dev_key)
+    limit_threads()
+    system, meta = load_checkpoint(o.checkpoint, with_extractor=False)
+    core = ServerCore(system.cfg, system.decoder.state_dict(), key=key, rejects=rt.rejects,
+                      deadline_s=o.deadline_ms / 1000.0)
+    published = {"predictions": 0}
+
+    def status() -> dict[str, Any]:
+        s = core.status()
+        s["counters"].update(published)
+        return s
+
+    def stats() -> dict[str, Any]:
+        s = status()
+        return {"counters": s["counters"], "version": core.vm.active, "versions": core.vm.history,
+                "snr_db": core.snr_estimates()}
+
+    rt.status_fn, rt.stats_fn = status, stats
+    session = rt.open(ZenohConfig(connect=o.connect))
+    try:
+        pub_pred = block_publisher(session, ks.predictions())
+        pub_snr = block_publisher(session, ks.snr())
+
+        def on_features(sample) -> None:
+            core.on_features(sample.payload, device_index(str(sample.key_expr)))
+
+        def on_bundle(sample) -> None:
+            if core.vm.on_bundle(sample.payload) is not None:
+                rt.request_status()  # the acknowledgement the adapter waits for
+
+        def on_commit(sample) -> None:
+            core.vm.on_commit(sample.payload)
+
+        def on_alive(role: str, pid: str, up: bool) -> None:
+            if role == "device" and pid.isdigit():
+                core.set_alive(int(pid), up)
+
+        subs = [session.declare_subscriber(ks.features_all(), safe_callback(on_features, rt.rejects, name="features")),
+                session.declare_subscriber(ks.rollout_server_all(), safe_callback(on_bundle, rt.rejects, name="bundle")),
+                session.declare_subscriber(ks.rollout_commit(), safe_callback(on_commit, rt.rejects, name="commit"))]
+        alive = AliveTracker(session, ks, rt.rejects, on_change=on_alive)
+        fetch(session, ks.rollout_server_all(), lambda p, k: safe_callback(lambda: core.vm.on_bundle(p), rt.rejects)())
+        fetch(session, ks.rollout_commit(), lambda p, k: safe_callback(lambda: core.vm.on_commit(p), rt.rejects)())
+        rt.declare_alive()
+        last_snr = last_fetch = 0.0
+
+        def publish(preds) -> None:
+            for p in preds:
+                pub_pred.put(encode("prediction", **p))
+            published["predictions"] += len(preds)
+
+        while not rt.stop.is_set():
+            publish(core.decode(core.collect(timeout=0.05)))
+            now = time.time()
+            if now - last_snr >= o.snr_period:
+                last_snr = now
+                est = core.snr_estimates()
+                if any(e is not None for e in est):
+                    pub_snr.put(encode("snr", t=now, snr_db=[float("nan") if e is None else e for e in est],
+                                       frame=core.last_decoded))
+            if core.vm.needs_bundle() and now - last_fetch > 2.0:
+                last_fetch = now
+                fetch(session, ks.rollout_server_all(), lambda p, k: safe_callback(lambda: core.vm.on_bundle(p), rt.rejects)())
+            rt.tick()
+        # shutdown: the frames still open are decoded (incomplete) rather than lost
+        publish(core.drain())
+        alive.undeclare()
+        for s in subs:
+            s.undeclare()
+    finally:
+        rt.close()
+    return stats()

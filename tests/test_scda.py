@@ -1,0 +1,126 @@
+"""SC-DA, the GAN baseline: generator geometry, a tiny end-to-end run, reproducibility, the harness."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from edge_emulator.adapt.scda import GanConfig, PatchDiscriminator, ResnetGenerator, run_scda
+from edge_emulator.config import SystemConfig, TrainConfig
+from edge_emulator.data import MultiDomainImageFolder
+from edge_emulator.models import EdgeInferenceSystem
+from edge_emulator.pipeline import domain_features, make_extractor
+from edge_emulator.training import train_source
+
+# A GAN small enough for a unit test (the real default is GanConfig()).
+TINY_GAN = dict(load_size=40, crop=32, base=8, n_blocks=1, d_base=8, d_layers=2, batch_size=2, pool_size=4)
+SRC, TGT = "render", "webcam"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # Tiny convolutions: one thread is faster, and much faster when other jobs hold the cores
+    # (two OpenMP threads then wait for each other at every op).
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_generator_keeps_the_shape_at_scene_and_crop_size():
+    torch.manual_seed(0)
+    cfg = GanConfig()
+    g = ResnetGenerator(cfg.base, cfg.n_down, cfg.n_blocks).eval()
+    with torch.no_grad():
+        for shape in [(1, 3, 224, 224), (2, 3, cfg.crop, cfg.crop), (1, 3, 63, 70)]:
+            y = g(torch.rand(shape) * 2 - 1)
+            assert y.shape == shape
+            assert y.abs().max() <= 1.0
+        assert ResnetGenerator(32, 2, 4)(torch.zeros(2, 3, 96, 96)).shape == (2, 3, 96, 96)
+    assert PatchDiscriminator(8)(torch.zeros(2, 3, 64, 64)).shape == (2, 1, 6, 6)
+
+
+def test_gan_config_is_checked():
+    with pytest.raises(ValueError):
+        GanConfig(crop=96, load_size=64).validate()
+    with pytest.raises(ValueError):
+        GanConfig(gan_iters=0).validate()
+    with pytest.raises(ValueError):
+        GanConfig(crop=16, load_size=32).validate()  # too small for the 70x70 PatchGAN
+
+
+@pytest.fixture(scope="module")
+def small_task(builtin_small):
+    folder = MultiDomainImageFolder(builtin_small)
+    ex = make_extractor("resnet18", "none", seed=0)
+    cfg = SystemConfig(num_classes=len(folder.classes), classes=folder.classes, backbone="resnet18",
+                       feature_dim=512, image_size=64, view_size=48, cr=0.1)
+    feats = domain_features(folder, [SRC, TGT], ex, cfg, max_per_class=4, show_progress=False)
+    torch.manual_seed(0)
+    system = EdgeInferenceSystem(cfg)
+    train_source(system, feats[SRC], TrainConfig(epochs=3, batch_size=8, val_fraction=0.0))
+    return folder, ex, system, feats
+
+
+def _run(task, tmp_path, seed=0, **kw):
+    folder, ex, system, feats = task
+    return run_scda(folder, SRC, TGT, system, ex, seed=seed, gan_iters=3, gan=TINY_GAN, max_per_class=4,
+                    log_every=1, target_features=feats[TGT], **kw)
+
+
+def test_tiny_scda_runs_end_to_end(small_task, tmp_path):
+    folder, ex, system, feats = small_task
+    before = {k: v.clone() for k, v in system.state_dict().items()}
+    r = _run(small_task, tmp_path, use_cache=False, out_dir=tmp_path / "out", num_samples=3)
+    assert 0.0 <= r["target_accuracy"] <= 1.0
+    assert 0.0 <= r["test_d_accuracy"] <= 1.0
+    assert r["n_target"] == len(feats[TGT]) == 6 * 4
+    assert len(r["gan_history"]) == 3 and all(torch.isfinite(torch.tensor(h["cyc"])) for h in r["gan_history"])
+    assert r["gan_seconds"] > 0 and r["translate_seconds"] > 0 and r["extract_seconds"] > 0
+    assert (tmp_path / "out" / "scda-samples.png").is_file()
+    assert (tmp_path / "out" / "scda-G.safetensors").is_file()
+    # the source system is used as it is, never changed
+    assert all(torch.equal(before[k], v) for k, v in system.state_dict().items())
+
+
+def test_scda_is_reproducible_by_seed_and_cached(small_task, tmp_path):
+    a = _run(small_task, tmp_path, seed=1, use_cache=False)
+    b = _run(small_task, tmp_path, seed=1, use_cache=False)
+    c = _run(small_task, tmp_path, seed=2, use_cache=False)
+    assert a["gan_history"] == [{**h, "seconds": a["gan_history"][i]["seconds"]} for i, h in enumerate(b["gan_history"])]
+    assert a["predictions"] == b["predictions"] and a["target_accuracy"] == b["target_accuracy"]
+    assert [h["cyc"] for h in a["gan_history"]] != [h["cyc"] for h in c["gan_history"]]
+    # an identical call reads the translated features and the generator back from the cache
+    d1 = _run(small_task, tmp_path, seed=1, cache_dir=tmp_path / "cache")
+    d2 = _run(small_task, tmp_path, seed=1, cache_dir=tmp_path / "cache")
+    assert not d1["from_cache"] and d2["from_cache"]
+    assert d1["predictions"] == d2["predictions"] == a["predictions"]
+
+
+def test_scda_through_the_adapt_harness(builtin_small, tmp_path, monkeypatch):
+    from edge_emulator.adapt import METHODS, run_adapt_job
+
+    assert "sc-da" in METHODS
+    monkeypatch.setenv("EDGE_EMU_THREADS", "1")  # configure_torch() inside the job
+    m = run_adapt_job(method="sc-da", data=str(builtin_small), source=SRC, target=TGT, out=tmp_path / "run",
+                      backbone="resnet18", weights="none", epochs=2, max_per_class=1, curves=False,
+                      cache_dir=tmp_path / "cache", show_progress=False,
+                      extra_cfg={"extra": {"gan_iters": 2, "gan": TINY_GAN}})
+    assert m["method"] == "sc-da"
+    assert 0.0 <= m["target_accuracy"] <= 1.0
+    assert m["per_seed"][0]["scda"]["gan"]["gan_iters"] == 2
+    assert m["num_scenes"]["target"] == m["per_seed"][0]["scda"]["n_target"] == 6
+
+
+def test_scda_method_in_memory(small_task):
+    from edge_emulator.adapt import AdaptConfig, run_adapt
+
+    folder, ex, system, feats = small_task
+    ctx = {"folder": folder, "source_domain": SRC, "target_domain": TGT, "max_per_class": 4, "extractor": ex}
+    cfg = AdaptConfig(epochs=2, batch_size=8, extra={"gan_iters": 2, "gan": TINY_GAN})
+    adapted, hist = run_adapt(feats[SRC], feats[TGT], method="sc-da", system_cfg=system.cfg, cfg=cfg,
+                              snr_target=-5.0, context=ctx)
+    assert hist["target_logits"].shape == (len(feats[TGT]), len(folder.classes))
+    assert adapted.cfg.snr_db == [-5.0] * 4
+    with pytest.raises(ValueError, match="sc-da needs"):
+        run_adapt(feats[SRC], feats[TGT], method="sc-da", system_cfg=system.cfg, cfg=cfg, context={})
