@@ -363,3 +363,290 @@ def test_acl_allows_each_role_only_its_keys(tls_router):
     finally:
         for s in S.values():
             s.close()
+
+
+# --------------------------------------------------------------------------- systemd units + per-process configs
+SYSTEMD = DEPLOY / "systemd"
+CONFIG = DEPLOY / "config"
+UNITS = {
+    "edge-emu-router.service": "router",
+    "edge-emu-device@.service": "device",
+    "edge-emu-server.service": "server",
+    "edge-emu-adapter.service": "adapter",
+}
+SANDBOXING = {
+    "NoNewPrivileges": "yes", "ProtectSystem": "strict", "ProtectHome": "yes", "PrivateTmp": "yes",
+    "PrivateDevices": "yes", "CapabilityBoundingSet": "", "RestrictSUIDSGID": "yes",
+    "ProtectKernelTunables": "yes", "ProtectControlGroups": "yes",
+}
+
+
+def read_unit(path: Path) -> configparser.ConfigParser:
+    # systemd allows repeated keys (EnvironmentFile=): keep them all, joined by newlines
+    class MultiDict(dict):
+        def __setitem__(self, key, value):
+            if key in self and isinstance(value, list) and isinstance(self[key], list):
+                self[key].extend(value)
+            else:
+                super().__setitem__(key, value)
+
+    cp = configparser.RawConfigParser(dict_type=MultiDict, strict=False, empty_lines_in_values=False,
+                                      interpolation=None)
+    cp.optionxform = str  # case-sensitive keys
+    cp.read(path)
+    return cp
+
+
+def env_files(unit: configparser.ConfigParser) -> list[tuple[str, bool]]:
+    """(path, required) of every EnvironmentFile=, in order."""
+    out = []
+    for line in unit.get("Service", "EnvironmentFile", fallback="").splitlines():
+        line = line.strip()
+        if line:
+            out.append((line.lstrip("-"), not line.startswith("-")))
+    return out
+
+
+def read_env(path: Path) -> dict[str, str]:
+    env = {}
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        k, sep, v = line.partition("=")
+        assert sep and re.fullmatch(r"[A-Z_][A-Z0-9_]*", k), f"{path.name}: bad line {line!r}"
+        env[k] = v
+    return env
+
+
+def systemd_words(cmdline: str, env: dict[str, str], instance: str) -> list[str]:
+    """ExecStart= expanded the way systemd does: %i, ${VAR} (one word), $VAR (split on spaces)."""
+    words = []
+    for w in cmdline.replace("%i", instance).split():
+        if re.fullmatch(r"\$[A-Za-z_][A-Za-z0-9_]*", w):
+            words += env.get(w[1:], "").split()
+        else:
+            words.append(re.sub(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}", lambda m: env.get(m.group(1), ""), w))
+    return words
+
+
+def test_units_exist_and_have_the_expected_keys():
+    for name, role in UNITS.items():
+        u = read_unit(SYSTEMD / name)
+        assert u.get("Unit", "Description"), name
+        assert "network-online.target" in u.get("Unit", "After") and "network-online.target" in u.get("Unit", "Wants")
+        assert u.get("Install", "WantedBy") == "multi-user.target"
+        svc = dict(u.items("Service"))
+        assert svc["Restart"] == "on-failure" and svc["Type"] == "simple"
+        assert svc["User"] == "edge-emu" and svc["KillSignal"] == "SIGTERM"
+        for k, v in SANDBOXING.items():
+            assert svc.get(k) == v, f"{name}: {k}={svc.get(k)!r}, want {v!r}"
+        assert "MemoryDenyWriteExecute" not in svc  # torch's oneDNN JIT needs W+X pages
+        exec_start = svc["ExecStart"]
+        assert exec_start.startswith("/opt/edge-emu/.venv/bin/edge-emu " + role + " "), exec_start
+        files = [p for p, _ in env_files(u)]
+        if role == "router":
+            assert "/etc/edge-emu/key.env" not in files  # the router needs no signing key
+        else:
+            assert "/etc/edge-emu/key.env" in files, f"{name}: EDGE_EMU_KEY comes from key.env"
+            assert svc.get("StateDirectory") == "edge-emu"
+        if role == "device":
+            assert "--index %i" in exec_start and "/etc/edge-emu/device-%i.env" in files
+
+
+@pytest.mark.parametrize("name", sorted(UNITS))
+def test_unit_command_line_is_valid_for_the_cli(name):
+    """ExecStart, expanded with the example configs of deploy/config/, parses as a command of the
+    real `edge-emu` CLI (every option exists and has a valid value)."""
+    import typer
+
+    from edge_emulator.cli import app
+
+    try:  # typer >= 0.2x vendors click
+        from typer._click.exceptions import UsageError
+    except ImportError:  # pragma: no cover
+        from click import UsageError
+
+    u = read_unit(SYSTEMD / name)
+    env: dict[str, str] = {}
+    for path, required in env_files(u):
+        local = CONFIG / Path(path.replace("%i", "0")).name
+        if local.name == "key.env":
+            local = CONFIG / "key.env.example"
+        if not local.is_file():
+            assert not required, f"{name} needs {path}: no example {local.relative_to(ROOT)}"
+            continue
+        env.update(read_env(local))
+    words = systemd_words(u.get("Service", "ExecStart"), env, "0")
+    assert "" not in words, f"{name}: an unset ${{VAR}} would pass an empty argument: {words}"
+    group = typer.main.get_command(app)
+    with group.make_context("edge-emu", words[1:2]) as ctx:
+        cmd = group.get_command(ctx, words[1])
+        assert cmd is not None, f"edge-emu has no command {words[1]!r}"
+        try:
+            cmd.make_context(words[1], words[2:], parent=ctx)
+        except UsageError as e:
+            pytest.fail(f"{name}: `{' '.join(words[1:])}` is not a valid command line: {e.format_message()}")
+
+
+def test_example_configs_are_env_files():
+    names = {p.name for p in CONFIG.iterdir()}
+    assert {"edge-emu.env", "key.env.example", "router.env", "device.env", "server.env", "adapter.env"} <= names
+    for p in CONFIG.iterdir():
+        env = read_env(p)
+        assert env or p.name.startswith("device-"), p.name
+    assert read_env(CONFIG / "key.env.example")["EDGE_EMU_KEY"].startswith("hex:REPLACE")  # never a real key
+    # the example key must not be usable as a key by accident (load_key would accept any >= 16 bytes)
+    assert "REPLACE" in read_env(CONFIG / "key.env.example")["EDGE_EMU_KEY"]
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+def test_units_pass_systemd_analyze_verify(tmp_path):
+    """systemd's own parser: no unknown key, no unparsable value (the binary path is pointed at
+    this checkout's edge-emu, which must exist)."""
+    exe = Path(sys.executable).with_name("edge-emu")
+    if not exe.is_file():
+        pytest.skip(f"no edge-emu script next to {sys.executable}")
+    paths = []
+    for name in UNITS:
+        text = (SYSTEMD / name).read_text().replace("/opt/edge-emu/.venv/bin/edge-emu", str(exe))
+        dst = tmp_path / name.replace("@.", "@0.")
+        dst.write_text(text)
+        paths.append(str(dst))
+    r = subprocess.run(["systemd-analyze", "verify", *paths], capture_output=True, text=True, timeout=60)
+    noise = [l for l in (r.stdout + r.stderr).splitlines()
+             if l.strip() and "/opt/edge-emu" not in l and "Documentation" not in l]
+    assert r.returncode == 0 and not noise, "\n".join(noise)
+
+
+def test_deploy_readme_names_existing_files():
+    text = (DEPLOY / "README.md").read_text()
+    named = set(re.findall(r"`((?:systemd|config|zenoh)/[A-Za-z0-9_.@-]+|gen-certs\.sh|make-router-config\.py)`", text))
+    assert len(named) >= 8
+    missing = sorted(n for n in named if not (DEPLOY / n).exists())
+    assert not missing, f"deploy/README.md names missing files: {missing}"
+    for unit in UNITS:
+        assert unit in text
+
+
+# --------------------------------------------------------------------------- the real processes over mTLS + ACL
+# Runs an `edge-emu` command with a zenoh JSON5 file merged into every session it opens
+# (ZenohConfig.extra_json5), standing in for a `--zenoh-config` option of the CLI.
+ZENOH_SHIM = """
+import sys
+import edge_emulator.transport.session as s
+extra = open(sys.argv[1]).read()
+orig = s.build_config
+def build_config(cfg):
+    if not cfg.extra_json5:
+        cfg.extra_json5 = extra
+    return orig(cfg)
+s.build_config = build_config
+from edge_emulator.cli import main
+sys.argv = ["edge-emu", *sys.argv[2:]]
+main()
+"""
+
+
+def _cli_option(command: str, option: str) -> bool:
+    import typer
+
+    from edge_emulator.cli import app
+
+    group = typer.main.get_command(app)
+    with group.make_context("edge-emu", ["--help"], resilient_parsing=True) as ctx:
+        cmd = group.get_command(ctx, command)
+        return cmd is not None and any(option in p.opts for p in cmd.params)
+
+
+@needs_openssl
+@pytest.mark.slow
+def test_emulator_processes_over_mtls_with_access_control(certs, builtin_small, tmp_path):
+    """router.json5's access control and gen-certs.sh's identities are enough for the real
+    processes: `edge-emu router` (TLS only, mTLS, ACL), server, adapter and 4 devices each with
+    its own certificate stream, adapt and redeploy; the monitor identity watches read-only."""
+    from edge_emulator.checkpoint import save_checkpoint
+    from edge_emulator.config import SystemConfig
+    from edge_emulator.data import MultiDomainImageFolder
+    from edge_emulator.models import EdgeInferenceSystem
+    from edge_emulator.transport import decode
+
+    for cmd in ("router", "device", "server", "adapter"):
+        if not _cli_option(cmd, "--connect" if cmd != "router" else "--listen"):
+            pytest.skip(f"edge-emu {cmd} is not there yet")
+    K = 4
+    tls4 = tmp_path / "tls"
+    r = subprocess.run(["bash", str(GEN_CERTS), "-o", str(tls4), "-n", str(K), "-d", "2"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    ep = f"tls/127.0.0.1:{free_port()}"
+    (tls4 / "router-acl.json5").write_text(mrc.render(mrc.build(devices=K, listen=ep, certs=str(tls4)), "test"))
+    classes = list(MultiDomainImageFolder(builtin_small).classes)
+    cfg = SystemConfig(num_classes=len(classes), classes=classes, num_devices=K, backbone="resnet18", weights="none",
+                       snr_db=[10.0] * K)
+    ckpt = save_checkpoint(tmp_path / "ckpt", EdgeInferenceSystem(cfg), extra={"data": str(builtin_small), "source": "render"})
+    env = dict(os.environ, EDGE_EMU_KEY="hex:" + "3c" * 32, EDGE_EMU_THREADS="1", OMP_NUM_THREADS="1",
+               PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    procs: dict[str, subprocess.Popen] = {}
+
+    def spawn(name: str, identity_file: Path, args: list[str]) -> None:
+        with open(logs / f"{name}.log", "w") as fh:
+            procs[name] = subprocess.Popen([sys.executable, "-c", ZENOH_SHIM, str(identity_file), *args], stdout=fh,
+                                           stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
+
+    def log(name: str) -> str:
+        return (logs / f"{name}.log").read_text(errors="replace")[-2500:]
+
+    t0 = str(int(time.time()))
+    try:
+        spawn("router", tls4 / "router-acl.json5", ["router", "--listen", ep])
+        assert wait_for(lambda: "listening" in log("router") or procs["router"].poll() is not None, 60), log("router")
+        assert procs["router"].poll() is None, log("router")
+        spawn("server", tls4 / "server.json5", ["server", "--checkpoint", str(ckpt), "--connect", ep,
+                                                "--stats", str(tmp_path / "server.json")])
+        spawn("adapter", tls4 / "adapter.json5", ["adapter", "--checkpoint", str(ckpt), "--connect", ep,
+                                                  "--state-dir", str(tmp_path / "state"), "--data", str(builtin_small),
+                                                  "--adapt-after", "12", "--epochs", "2", "--finetune-epochs", "1",
+                                                  "--stats", str(tmp_path / "adapter.json")])
+        for k in range(K):
+            spawn(f"device-{k}", tls4 / f"device-{k}.json5",
+                  ["device", "--checkpoint", str(ckpt), "--index", str(k), "--connect", ep, "--data", str(builtin_small),
+                   "--domain", "clutter", "--fps", "4", "--t0", t0, "--duration", "150", "--wait-peers", "90",
+                   "--stats", str(tmp_path / f"device-{k}.json")])
+        preds: list[dict] = []
+        adapter_states: list[str] = []
+        monitor = open_session(ZenohConfig(connect=[ep], extra_json5=(tls4 / "monitor.json5").read_text()))
+        try:
+            ks = KeySpace("default")
+            monitor.declare_subscriber(ks.predictions(), lambda s: preds.append(decode(s.payload, "prediction")))
+            monitor.declare_subscriber(ks.adapter_status(), lambda s: adapter_states.append(decode(s.payload, "adapter_status")["state"]))
+
+            def redeployed() -> bool:
+                for n, p in procs.items():
+                    assert p.poll() is None, f"{n} exited {p.returncode}:\n{log(n)}"
+                return "committed" in adapter_states and any(p["version"] == 1 for p in preds[-3:])
+
+            assert wait_for(redeployed, 240, 0.5), (f"no redeploy over mTLS+ACL; adapter states {sorted(set(adapter_states))}, "
+                                                    f"{len(preds)} predictions\n{log('adapter')}\n{log('server')}")
+            time.sleep(1.0)
+        finally:
+            monitor.close()
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, 15)
+        for n, p in procs.items():
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, 9)
+                p.wait(5)
+    assert {p["version"] for p in preds} == {0, 1}
+    assert not any(p.get("mismatched") for p in preds)
+    st = json.loads((tmp_path / "server.json").read_text())
+    assert st["counters"]["decoded"] >= len(preds) > 0
+    assert not st["rejected"], st["rejected"]
+    for k in range(K):
+        d = json.loads((tmp_path / f"device-{k}.json").read_text())
+        assert d["version"] == 1 and not d["rejected"], d

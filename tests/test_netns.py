@@ -59,10 +59,18 @@ class Lab:
             _ip("-n", h, "addr", "add", f"{self.addr[h]}/24", "dev", "eth0")
             _ip("-n", h, "link", "set", "eth0", "up")
 
-    def spawn(self, ns: str, args: list[str], **kw) -> subprocess.Popen:
-        env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
-        p = subprocess.Popen([IP, "netns", "exec", ns, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True, env=env, cwd=ROOT, **kw)
+    def spawn(self, ns: str, args: list[str], *, env: dict[str, str] | None = None, log: Path | None = None,
+              **kw) -> subprocess.Popen:
+        """Run ``args`` in namespace ``ns``; output to pipes, or (long runs) to the file ``log``."""
+        env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1", **(env or {}))
+        out = open(log, "w") if log else subprocess.PIPE
+        try:
+            p = subprocess.Popen([IP, "netns", "exec", ns, *args], stdout=out,
+                                 stderr=subprocess.STDOUT if log else subprocess.PIPE,
+                                 text=True, env=env, cwd=ROOT, **kw)
+        finally:
+            if log:
+                out.close()
         self.procs.append(p)
         return p
 
@@ -212,3 +220,83 @@ def test_router_devices_and_server_in_separate_namespaces(lab):
     assert res["alive"] == [f"edge/netns/alive/device/{k}" for k in range(K)]
     router.stdin.close()
     assert router.wait(20) == 0
+
+
+def _cli_has(*commands: str) -> str | None:
+    """None when `edge-emu` has every command, else why not."""
+    try:
+        import typer
+
+        from edge_emulator.cli import app
+    except Exception as e:  # noqa: BLE001
+        return f"edge_emulator.cli not importable: {e}"
+    group = typer.main.get_command(app)
+    with group.make_context("edge-emu", ["--help"], resilient_parsing=True) as ctx:
+        missing = [c for c in commands if group.get_command(ctx, c) is None]
+    return f"edge-emu lacks commands {missing}" if missing else None
+
+
+def _make_checkpoint(out: Path, data: Path, K: int) -> Path:
+    from edge_emulator.checkpoint import save_checkpoint
+    from edge_emulator.config import SystemConfig
+    from edge_emulator.data import MultiDomainImageFolder
+    from edge_emulator.models import EdgeInferenceSystem
+
+    classes = list(MultiDomainImageFolder(data).classes)
+    cfg = SystemConfig(num_classes=len(classes), classes=classes, num_devices=K, backbone="resnet18",
+                       weights="none", snr_db=[10.0] * K)
+    return save_checkpoint(out, EdgeInferenceSystem(cfg), extra={"data": str(data), "source": "render"})
+
+
+@pytest.mark.slow
+def test_emulator_processes_in_separate_namespaces(lab, builtin_small, tmp_path):
+    """`edge-emu router` in one namespace, `edge-emu server` and 4 `edge-emu device` in four
+    others, all over the private bridge: the server decodes complete frames from every device."""
+    why = _cli_has("router", "device", "server")
+    if why:
+        pytest.skip(why)
+    K, DURATION = 4, 8.0
+    ckpt = _make_checkpoint(tmp_path / "ckpt", builtin_small, K)
+    ep = f"tcp/{ROUTER_ADDR}:{PORT}"
+    py = [sys.executable, "-m", "edge_emulator.cli"]
+    # (the children inherit the test session's isolated EDGE_EMU_CACHE)
+    env = {"EDGE_EMU_KEY": "hex:" + "5a" * 32, "EDGE_EMU_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    t0 = str(int(time.time()))
+    logs = tmp_path / "logs"
+    logs.mkdir()
+
+    def spawn(name, ns, args):
+        return lab.spawn(ns, py + args, env=env, log=logs / f"{name}.log")
+
+    def log_of(name: str) -> str:
+        return (logs / f"{name}.log").read_text(errors="replace")[-3000:]
+
+    router = spawn("router", lab.router_ns, ["router", "--listen", ep])
+    end = time.monotonic() + 60
+    while "listening" not in log_of("router"):
+        assert router.poll() is None and time.monotonic() < end, f"router did not start: {log_of('router')}"
+        time.sleep(0.1)
+    server_stats = tmp_path / "server.json"
+    server = spawn("server", lab.hosts[K], ["server", "--checkpoint", str(ckpt), "--connect", ep,
+                                            "--stats", str(server_stats)])
+    devices = [spawn(f"device-{k}", lab.hosts[k], ["device", "--checkpoint", str(ckpt), "--index", str(k), "--connect", ep,
+                                    "--data", str(builtin_small), "--domain", "clutter", "--fps", "4", "--t0", t0,
+                                    "--duration", str(DURATION), "--wait-peers", "60", "--offer-every", "0",
+                                    "--stats", str(tmp_path / f"device-{k}.json")])
+               for k in range(K)]
+    for k, d in enumerate(devices):
+        try:
+            rc = d.wait(150)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"device {k} did not finish")
+        assert rc == 0, f"device {k} exited {rc}: {log_of(f'device-{k}')}"
+    time.sleep(1.5)  # the last frames' deadline
+    server.terminate()
+    assert server.wait(30) == 0, log_of("server")
+    sent = [json.loads((tmp_path / f"device-{k}.json").read_text())["frames_sent"] for k in range(K)]
+    st = json.loads(server_stats.read_text())
+    c = st["counters"]
+    assert min(sent) >= 0.5 * DURATION * 4, sent
+    assert c["views"] == sum(sent), (c, sent)  # every view crossed the lab
+    assert c["decoded"] >= min(sent) and c["decoded"] - c["incomplete"] >= 0.8 * min(sent), c
+    assert c["mismatched"] == 0 and not st["rejected"], st

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from edge_emulator.adapt.scda import GanConfig, PatchDiscriminator, ResnetGenerator, run_scda
+from edge_emulator.adapt.scda import GanConfig, PatchDiscriminator, ResnetGenerator, build_gan, run_scda
 from edge_emulator.config import SystemConfig, TrainConfig
 from edge_emulator.data import MultiDomainImageFolder
 from edge_emulator.models import EdgeInferenceSystem
@@ -28,15 +28,18 @@ def _one_thread():
 
 
 def test_generator_keeps_the_shape_at_scene_and_crop_size():
-    torch.manual_seed(0)
     cfg = GanConfig()
-    g = ResnetGenerator(cfg.base, cfg.n_down, cfg.n_blocks).eval()
+    g = build_gan(cfg, seed=0)["G"].eval()
     with torch.no_grad():
         for shape in [(1, 3, 224, 224), (2, 3, cfg.crop, cfg.crop), (1, 3, 63, 70)]:
-            y = g(torch.rand(shape) * 2 - 1)
-            assert y.shape == shape
-            assert y.abs().max() <= 1.0
-        assert ResnetGenerator(32, 2, 4)(torch.zeros(2, 3, 96, 96)).shape == (2, 3, 96, 96)
+            x = torch.rand(shape) * 2 - 1
+            y = g(x)
+            assert y.shape == shape and y.abs().max() <= 1.0
+            # the residual generator starts as the identity (up to the 0.999 clamp of atanh)
+            torch.testing.assert_close(y, x.clamp(-0.999, 0.999), atol=1e-5, rtol=1e-5)
+        for plain in (ResnetGenerator(16, 2, 3, residual=False), ResnetGenerator(32, 2, 4, up="nearest")):
+            for shape in [(1, 3, 224, 224), (2, 3, 96, 96)]:
+                assert plain(torch.zeros(shape)).shape == shape
     assert PatchDiscriminator(8)(torch.zeros(2, 3, 64, 64)).shape == (2, 1, 6, 6)
 
 
@@ -77,6 +80,7 @@ def test_tiny_scda_runs_end_to_end(small_task, tmp_path):
     assert r["n_target"] == len(feats[TGT]) == 6 * 4
     assert len(r["gan_history"]) == 3 and all(torch.isfinite(torch.tensor(h["cyc"])) for h in r["gan_history"])
     assert r["gan_seconds"] > 0 and r["translate_seconds"] > 0 and r["extract_seconds"] > 0
+    assert 0.0 <= r["mean_abs_change"] < 255.0
     assert (tmp_path / "out" / "scda-samples.png").is_file()
     assert (tmp_path / "out" / "scda-G.safetensors").is_file()
     # the source system is used as it is, never changed
@@ -124,3 +128,20 @@ def test_scda_method_in_memory(small_task):
     assert adapted.cfg.snr_db == [-5.0] * 4
     with pytest.raises(ValueError, match="sc-da needs"):
         run_adapt(feats[SRC], feats[TGT], method="sc-da", system_cfg=system.cfg, cfg=cfg, context={})
+
+
+def test_an_untrained_generator_leaves_the_features_unchanged(small_task):
+    """The residual G starts as the identity, so the translated path reproduces the cached features."""
+    from edge_emulator.adapt.scda import extract_translated_features, translate
+    from edge_emulator.cache import select_samples
+
+    folder, ex, system, feats = small_task
+    g = build_gan(GanConfig(**TINY_GAN), seed=0)["G"]
+    scenes = torch.randint(0, 256, (3, 3, 40, 40), dtype=torch.uint8)
+    assert torch.equal(translate(g, scenes), scenes)
+    samples = select_samples(folder.samples(TGT), 4)
+    fs, t = extract_translated_features(samples, g, ex.module, domain=TGT, classes=folder.classes,
+                                        image_size=system.cfg.image_size, view_size=system.cfg.view_size)
+    torch.testing.assert_close(fs.x, feats[TGT].x, atol=2e-3, rtol=2e-3)  # the cache stores float16
+    assert torch.equal(fs.y, feats[TGT].y)
+    assert t["mean_abs_change"] == 0.0

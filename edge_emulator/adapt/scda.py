@@ -18,11 +18,16 @@ What this module does, compact and on the CPU:
        L_D = 0.5 * [(D(real) - 1)^2 + D(fake)^2]        (fakes from a 50-image history pool)
 
    Generators: fully convolutional ResNet (7x7 stem, ``n_down`` stride-2 downsamplings,
-   ``n_blocks`` residual blocks, nearest-upsample + 3x3 conv back up, tanh), instance norm.
+   ``n_blocks`` residual blocks, transposed convs back up, 7x7 out), instance norm, 16 base
+   channels (32 costs 3x as much to apply to every target scene on the CPU). By default the
+   generator is *residual*, ``y = tanh(atanh(x) + h(x))`` with ``h`` starting at 0: it begins as
+   the identity and learns a change of style, which a few hundred CPU iterations can give, where
+   a plain CycleGAN generator after the same budget still returns blurred, washed-out images.
    Discriminators: 70x70 PatchGAN (3 stride-2 layers). Adam 2e-4, betas (0.5, 0.999), constant
    then linearly decayed to 0 over the second half of the ``gan_iters`` iterations. Training
    samples are random ``crop`` x ``crop`` crops (with horizontal flips) of the images resized
-   to ``load_size``; no label of either domain is used.
+   to ``load_size`` (default 224, the scene size: G is trained at the scale it is applied at);
+   no label of either domain is used.
 2. Every target scene (224 x 224) goes through ``G`` at full size, is split into the K device
    views and passes the *unchanged* source system: the frozen E_SRE (the source model's
    backbone and weights), the source model's compressors, the channel and the decoder.
@@ -62,7 +67,7 @@ log = logging.getLogger(__name__)
 
 METHOD = "sc-da"
 SCDA_LAYOUT = "scda/1"
-DEFAULT_GAN_ITERS = 600
+DEFAULT_GAN_ITERS = 300
 
 
 # ----------------------------------------------------------------------------- networks
@@ -80,13 +85,21 @@ class ResidualBlock(nn.Module):
 class ResnetGenerator(nn.Module):
     """Fully convolutional image-to-image generator, [B, 3, H, W] in [-1, 1] -> same shape.
 
-    Any H, W works: inputs whose sides are not multiples of ``2**n_down`` are reflection-padded
-    and the output cropped back.
+    7x7 stem, ``n_down`` stride-2 convs, ``n_blocks`` residual blocks, ``n_down`` transposed
+    stride-2 convs (CycleGAN's layout; ``up="nearest"`` uses nearest upsampling + 3x3 conv instead,
+    4x the multiply-adds of those layers), 7x7 output conv. With ``residual`` the network predicts
+    a change of the input in logit space, ``y = tanh(atanh(x) + h(x))``, and its last conv starts at
+    zero, so an untrained generator is the identity (a global skip as in SimGAN / PixelDA
+    refiners); otherwise ``y = tanh(h(x))`` (plain CycleGAN). Any H, W works: sides that are not
+    multiples of ``2**n_down`` are reflection-padded and the output cropped back.
     """
 
-    def __init__(self, base: int = 32, n_down: int = 2, n_blocks: int = 4) -> None:
+    def __init__(self, base: int = 16, n_down: int = 2, n_blocks: int = 3, residual: bool = True,
+                 up: str = "transpose") -> None:
         super().__init__()
-        self.n_down = n_down
+        if up not in ("transpose", "nearest"):
+            raise ValueError(f"unknown upsampling {up!r}; choose transpose or nearest")
+        self.n_down, self.residual = n_down, residual
         layers: list[nn.Module] = [nn.ReflectionPad2d(3), nn.Conv2d(3, base, 7), nn.InstanceNorm2d(base),
                                    nn.ReLU(inplace=True)]
         c = base
@@ -95,19 +108,29 @@ class ResnetGenerator(nn.Module):
             c *= 2
         layers += [ResidualBlock(c) for _ in range(n_blocks)]
         for _ in range(n_down):
-            layers += [nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(c, c // 2, 3, padding=1),
-                       nn.InstanceNorm2d(c // 2), nn.ReLU(inplace=True)]
+            if up == "transpose":
+                layers += [nn.ConvTranspose2d(c, c // 2, 3, stride=2, padding=1, output_padding=1)]
+            else:
+                layers += [nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(c, c // 2, 3, padding=1)]
+            layers += [nn.InstanceNorm2d(c // 2), nn.ReLU(inplace=True)]
             c //= 2
-        layers += [nn.ReflectionPad2d(3), nn.Conv2d(c, 3, 7), nn.Tanh()]
+        layers += [nn.ReflectionPad2d(3), nn.Conv2d(c, 3, 7)]
         self.net = nn.Sequential(*layers)
+
+    def reset_output(self) -> None:
+        """Zero the last conv: with ``residual`` the generator is then exactly the identity."""
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h, w = x.shape[-2:]
         m = 2 ** self.n_down
         ph, pw = (-h) % m, (-w) % m
-        if ph or pw:
-            x = F.pad(x, (0, pw, 0, ph), mode="reflect")
-        return self.net(x)[..., :h, :w]
+        xp = F.pad(x, (0, pw, 0, ph), mode="reflect") if ph or pw else x
+        d = self.net(xp)[..., :h, :w]
+        if self.residual:
+            return torch.tanh(torch.atanh(x.clamp(-0.999, 0.999)) + d)
+        return torch.tanh(d)
 
 
 class PatchDiscriminator(nn.Module):
@@ -131,7 +154,7 @@ class PatchDiscriminator(nn.Module):
 
 def _init_weights(m: nn.Module) -> None:
     # CycleGAN's "normal" init: N(0, 0.02) for convs, zero bias.
-    if isinstance(m, nn.Conv2d):
+    if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
         nn.init.normal_(m.weight, 0.0, 0.02)
         if m.bias is not None:
             nn.init.zeros_(m.bias)
@@ -144,11 +167,13 @@ class GanConfig:
 
     gan_iters: int = DEFAULT_GAN_ITERS
     batch_size: int = 4
-    load_size: int = 128  # images are resized to this square side for training
-    crop: int = 64  # random training crops (the generator is applied to full 224 scenes)
+    load_size: int = 224  # images are resized to this side for training: the scene size, so that G
+    crop: int = 64  # learns on random crops at the scale it is applied at (full 224 scenes)
     base: int = 16  # generator channels after the stem
     n_down: int = 2
     n_blocks: int = 3
+    residual: bool = True  # G starts as the identity and learns a change of its input
+    up: str = "transpose"
     d_base: int = 32
     d_layers: int = 3  # 3: 70x70 patches; the crop must be >= 2**(d_layers + 1) + 8 or so
     lr: float = 2e-4
@@ -243,17 +268,23 @@ def _lsgan(pred: torch.Tensor, real: bool) -> torch.Tensor:
     return F.mse_loss(pred, torch.ones_like(pred) if real else torch.zeros_like(pred))
 
 
+def make_generator(cfg: GanConfig) -> ResnetGenerator:
+    return ResnetGenerator(cfg.base, cfg.n_down, cfg.n_blocks, cfg.residual, cfg.up)
+
+
 def build_gan(cfg: GanConfig, seed: int) -> dict[str, nn.Module]:
     gen_state = torch.random.get_rng_state()
     torch.manual_seed(seed)
     nets = {
-        "G": ResnetGenerator(cfg.base, cfg.n_down, cfg.n_blocks),  # target -> source
-        "F": ResnetGenerator(cfg.base, cfg.n_down, cfg.n_blocks),  # source -> target
+        "G": make_generator(cfg),  # target -> source
+        "F": make_generator(cfg),  # source -> target
         "D_S": PatchDiscriminator(cfg.d_base, cfg.d_layers),
         "D_T": PatchDiscriminator(cfg.d_base, cfg.d_layers),
     }
     for m in nets.values():
         m.apply(_init_weights)
+    if cfg.residual:
+        nets["G"].reset_output(), nets["F"].reset_output()
     torch.random.set_rng_state(gen_state)
     return nets
 
@@ -337,22 +368,29 @@ def extract_translated_features(samples: Sequence[tuple[Path, int]], generator: 
                                 progress: Callable[[int, int], None] | None = None) -> tuple[FeatureSet, dict]:
     """Like cache.extract_features, with G applied to every full scene before the view split.
 
-    Returns the FeatureSet (features of the translated views) and the timings
-    ``{"translate_seconds", "extract_seconds"}`` (image loading counts as translation).
+    Returns the FeatureSet (features of the translated views) and
+    ``{"translate_seconds", "extract_seconds", "mean_abs_change"}``: image loading counts as
+    translation; ``mean_abs_change`` is the mean |G(t) - t| in grey levels (0..255), a label-free
+    measure of how much the GAN changes the target images.
     """
     from ..data import load_rgb
 
     generator = generator.to(device).eval()
     extractor = extractor.to(device).eval()
     feats, labels, paths, skipped = [], [], [], 0
-    t_tr = t_ex = 0.0
+    t_tr = t_ex = change = 0.0
+    pixels = 0
     pend_s, pend_y, pend_p = [], [], []
 
     def flush() -> None:
         nonlocal t_tr, t_ex
+        nonlocal change, pixels
         t0 = time.perf_counter()
-        scenes = translate(generator, torch.stack(pend_s), device)
+        orig = torch.stack(pend_s)
+        scenes = translate(generator, orig, device)
         t1 = time.perf_counter()
+        change += float((scenes.float() - orig.float()).abs().sum())
+        pixels += orig.numel()
         views = split_views(scenes, num_views, view_size)  # [B, K, 3, v, v]
         b = views.shape[0]
         f = extractor(preprocess(views.flatten(0, 1).to(device))).view(b, num_views, -1)
@@ -380,7 +418,7 @@ def extract_translated_features(samples: Sequence[tuple[Path, int]], generator: 
         raise ValueError(f"domain {domain!r}: no readable image")
     fs = FeatureSet(torch.cat(feats), torch.tensor(labels, dtype=torch.long), domain, list(classes), paths, skipped,
                     t_tr + t_ex)
-    return fs, {"translate_seconds": t_tr, "extract_seconds": t_ex}
+    return fs, {"translate_seconds": t_tr, "extract_seconds": t_ex, "mean_abs_change": change / max(pixels, 1)}
 
 
 def save_samples_png(path: Path, target_scenes: torch.Tensor, translated: torch.Tensor,
@@ -455,7 +493,7 @@ def scda_features(folder, source: str, target: str, extractor, *, num_devices: i
 
             meta = json.loads(stem.with_name(stem.name + ".json").read_text())
             timings, history = meta.get("scda_timings", {}), meta.get("gan_history", [])
-            G = ResnetGenerator(gan.base, gan.n_down, gan.n_blocks)
+            G = make_generator(gan)
             G.load_state_dict(load_file(str(g_path)))
             from_cache = True
             log.info("sc-da %s->%s: translated features from the cache (%s)", target, source, key)
@@ -483,7 +521,8 @@ def scda_features(folder, source: str, target: str, extractor, *, num_devices: i
     info: dict[str, Any] = {
         "gan_seconds": timings.get("gan_seconds", 0.0), "gan_load_seconds": timings.get("gan_load_seconds", 0.0),
         "translate_seconds": timings.get("translate_seconds", 0.0),
-        "extract_seconds": timings.get("extract_seconds", 0.0), "from_cache": from_cache, "cache_key": key,
+        "extract_seconds": timings.get("extract_seconds", 0.0),
+        "mean_abs_change": timings.get("mean_abs_change"), "from_cache": from_cache, "cache_key": key,
         "gan": asdict(gan), "gan_history": history, "n_target": len(fs), "skipped": fs.skipped,
     }
     if out_dir is not None:

@@ -45,7 +45,7 @@ class AdapterOptions:
     finetune_epochs: int = 10
     batch_size: int = 16
     seed: int = 0
-    margin_s: float = 0.5
+    margin_s: float = 0.25
     ack_timeout_s: float = 60.0
     parent_pid: int | None = None
     stats: Path | None = None
@@ -189,7 +189,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
             if best is None:
                 return None
             f, fps = best
-            return int(math.ceil(f + max(2.0, o.margin_s * fps)))
+            return int(math.ceil(f + max(1.0, o.margin_s * fps)))
 
         while not rt.stop.is_set():
             now = time.time()
@@ -217,11 +217,13 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
                     log.info("version %d trained (%s); publishing bundles", v, hist.get("implementation"))
                     publish_bundles(v)
                     last_pub = time.time()
+                    core.st["rollouts"][v]["published_at"] = last_pub
             elif state == "rolling_out":
                 v = core.st["published"]
                 ok, _ = reported(v, need_active=False)
                 frame = device_frame_now()
                 if ok and frame is not None:
+                    core.st["rollouts"][v]["acked_at"] = now
                     pub_commit.put(core.commit(v, frame))
                     log.info("version %d committed at frame %d", v, frame)
                     last_pub = time.time()

@@ -32,7 +32,8 @@ _HEAD = struct.Struct("<2sII")
 
 
 class OfferStore:
-    def __init__(self, path: Path, num_devices: int, feature_dim: int, fsync: bool = True) -> None:
+    def __init__(self, path: Path, num_devices: int, feature_dim: int, fsync: bool = True,
+                 readonly: bool = False) -> None:
         self.path = Path(path)
         self.K, self.a_in = int(num_devices), int(feature_dim)
         self.fsync = fsync
@@ -42,9 +43,13 @@ class OfferStore:
         self.records = 0
         self.duplicates = 0
         self.recovered_tail_bytes = 0
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.readonly = readonly
+        self._fh = None
+        if not readonly:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
         self._replay()
-        self._fh = open(self.path, "ab", buffering=0)
+        if not readonly:
+            self._fh = open(self.path, "ab", buffering=0)
 
     # -- replay ------------------------------------------------------------------------------
     def _replay(self) -> None:
@@ -68,7 +73,7 @@ class OfferStore:
                 break
             off += _HEAD.size + n
             good = off
-        if good < len(data):
+        if good < len(data) and not self.readonly:
             self.recovered_tail_bytes = len(data) - good
             log.warning("offer store %s: dropped a torn tail of %d bytes", self.path, len(data) - good)
             with open(self.path, "r+b") as fh:
@@ -100,6 +105,8 @@ class OfferStore:
             raise ValueError(f"feature of shape {f16.shape}, expected ({self.a_in},)")
         body = msgpack.packb({"frame": int(frame), "device": int(device), "dtype": "float16",
                               "f": f16.astype("<f2").tobytes()}, use_bin_type=True)
+        if self._fh is None:
+            raise RuntimeError("the offer store was opened read-only")
         with self._lock:
             if device in self._frames.get(frame, {}):
                 self.duplicates += 1
@@ -128,7 +135,6 @@ class OfferStore:
 
     def close(self) -> None:
         with self._lock:
-            try:
+            if self._fh is not None:
                 self._fh.close()
-            except Exception:  # noqa: BLE001
-                pass
+                self._fh = None

@@ -8,7 +8,7 @@ from typing import List, Optional
 
 import typer
 
-from ._app import app, console, friendly, print_table
+from ._app import app, console, err_console, friendly, print_table
 
 DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image>; default: the data the checkpoint was trained on"
 CONNECT_HELP = "Router endpoint(s) to connect to, e.g. tcp/10.0.0.1:7447 (default tcp/127.0.0.1:7447)"
@@ -139,7 +139,7 @@ def adapter(
     finetune_epochs: int = typer.Option(10, "--finetune-epochs", help="DASEIN step-2 epochs E_f"),
     batch_size: int = typer.Option(16, "--batch-size"),
     seed: int = typer.Option(0, "--seed"),
-    margin: float = typer.Option(0.5, "--margin", help="Commit the switch this many seconds ahead of the devices"),
+    margin: float = typer.Option(0.25, "--margin", help="Commit the switch this many seconds ahead of the devices"),
     key: Optional[str] = typer.Option(None, "--key", help=KEY_HELP),
     insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
     no_fsync: bool = typer.Option(False, "--no-fsync", hidden=True),
@@ -195,16 +195,17 @@ def up(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Source model; default: train one first"),
     fps: float = typer.Option(4.0, "--fps", help="Frames per second of the stream"),
     duration: float = typer.Option(120.0, "--duration", help="Seconds of streaming"),
-    adapt_after: int = typer.Option(120, "--adapt-after", help="Adapt once this many complete target samples are collected"),
+    adapt_after: int = typer.Option(80, "--adapt-after", help="Adapt once this many complete target samples are collected"),
     report: Optional[Path] = typer.Option(None, "--report", help="Write the report JSON here (default OUT/report.json)"),
     out: Path = typer.Option(Path("runs/up"), "--out", help="Run directory (logs, stats, adapter state, source model)"),
     snr: Optional[str] = typer.Option("2,0,-2,0", "--snr", help="The devices' link SNRs in dB, one or per device ('' = the checkpoint's)"),
     snr_target: Optional[str] = typer.Option(None, "--snr-target", help="Step-2 SNR override (default: the server's estimate)"),
     after_redeploy: Optional[float] = typer.Option(None, "--after-redeploy", help="Stop this many seconds after the redeploy"),
-    backbone: str = typer.Option("resnet18", "--backbone", help="Backbone of the source model trained first"),
+    backbone: Optional[str] = typer.Option(None, "--backbone", help="Backbone of the source model trained first (default: mobilenet_v2 with ImageNet weights when found offline, else resnet18)"),
+    weights: str = typer.Option("auto", "--weights", help="auto | imagenet | none | PATH: backbone weights of the source model trained first (auto: ImageNet if the file is in the torch hub cache or ../shared/weights, else random init)"),
     epochs: int = typer.Option(30, "--epochs", help="Epochs of the source model trained first"),
     source_snr: float = typer.Option(10.0, "--source-snr", help="SNR (dB) of the source model trained first"),
-    max_per_class: Optional[int] = typer.Option(None, "--max-per-class", help="Use only the first N images of each class"),
+    max_per_class: Optional[int] = typer.Option(None, "--max-per-class", help="Use only the first N images of each class (default: the checkpoint's; 20 when training on the built-in data)"),
     builtin_per_class: int = typer.Option(40, "--builtin-per-class", help="Size of the generated built-in data"),
     adapt_epochs: int = typer.Option(30, "--adapt-epochs", help="DASEIN step-1 epochs"),
     finetune_epochs: int = typer.Option(10, "--finetune-epochs", help="DASEIN step-2 epochs"),
@@ -220,13 +221,17 @@ def up(
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    r = run_up(UpOptions(devices=devices, data=data, source=source, target=target, checkpoint=checkpoint, fps=fps,
-                         duration=duration, adapt_after=adapt_after, report=report, out=out, snr=snr or None,
-                         snr_target=snr_target, after_redeploy=after_redeploy, backbone=backbone, epochs=epochs,
-                         source_snr=source_snr, max_per_class=max_per_class, builtin_per_class=builtin_per_class,
-                         adapt_epochs=adapt_epochs, finetune_epochs=finetune_epochs, deadline_ms=deadline_ms,
-                         port=port, system=system, live=live, seed=seed, verbose=verbose),
-               say=lambda s: console.print(s, highlight=False))
+    opts = UpOptions(devices=devices, data=data, source=source, target=target, checkpoint=checkpoint, fps=fps,
+                     duration=duration, adapt_after=adapt_after, report=report, out=out, snr=snr or None,
+                     snr_target=snr_target, after_redeploy=after_redeploy, backbone=backbone, weights=weights,
+                     epochs=epochs, source_snr=source_snr, max_per_class=max_per_class,
+                     builtin_per_class=builtin_per_class, adapt_epochs=adapt_epochs, finetune_epochs=finetune_epochs,
+                     deadline_ms=deadline_ms, port=port, system=system, live=live, seed=seed, verbose=verbose)
+    try:
+        r = run_up(opts, say=lambda s: console.print(s, highlight=False))
+    except RuntimeError as exc:
+        err_console.print(f"[red]error:[/red] {exc}", highlight=False)
+        raise typer.Exit(1)
     print_report(r)
 
 
@@ -234,7 +239,8 @@ def run_demo(out: Path, duration: float = 150.0) -> dict:
     """`make demo`: `up --devices 4` on the built-in data, bounded in time; prints the summary."""
     from ..emulator.up import UpOptions, run_up
 
-    r = run_up(UpOptions(devices=4, out=Path(out), duration=duration, after_redeploy=45.0),
+    r = run_up(UpOptions(devices=4, out=Path(out), duration=duration, adapt_after=80, adapt_epochs=30,
+                         finetune_epochs=10, after_redeploy=40.0),
                say=lambda s: console.print(s, highlight=False))
     print_report(r)
     return r

@@ -57,6 +57,7 @@ def table(
     max_per_class: Optional[int] = typer.Option(None, "--max-per-class"),
     cache_dir: Optional[Path] = typer.Option(None, "--cache-dir"),
     device: str = typer.Option("cpu", "--torch-device"),
+    report_only: bool = typer.Option(False, "--report-only", help="Train nothing: summarise the stored results"),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """All transfer tasks at CR 0.1, 5 dB: Test-d, SC-DA, DANN, DASEIN-S1 (mean ± std over seeds), analog and digital."""
@@ -67,7 +68,8 @@ def table(
     r = run_table(data=data, out=out, seeds=seeds, tasks=tasks, epochs=epochs,
                   channels=[c.strip() for c in channels.split(",") if c.strip()],
                   methods=[m.strip() for m in methods.split(",")] if methods else None, cr=cr, snr=snr, bits=bits,
-                  backbone=backbone, weights=weights, cache_dir=cache_dir, max_per_class=max_per_class, device=device)
+                  backbone=backbone, weights=weights, cache_dir=cache_dir, max_per_class=max_per_class, device=device,
+                  report_only=report_only)
     console.print((out / "table.md").read_text())
     if r["not_available"]:
         console.print(f"not available: {', '.join(r['not_available'])}")

@@ -44,19 +44,20 @@ class UpOptions:
     checkpoint: Path | None = None
     fps: float = 4.0
     duration: float = 120.0
-    adapt_after: int = 120
+    adapt_after: int = 80
     report: Path | None = None
     out: Path = Path("runs/up")
     snr: str | None = DEFAULT_TARGET_SNR  # the devices' actual links (None: the checkpoint's SNR)
     snr_target: str | None = None  # DASEIN step-2 SNR override (None: the server's estimate)
     after_redeploy: float | None = None  # stop this long after the redeploy (None: run the duration)
     # source training when no checkpoint is given (fast CPU settings)
-    backbone: str = "resnet18"
+    backbone: str | None = None  # None: mobilenet_v2 with ImageNet weights if found offline, else resnet18
+    weights: str = "auto"  # auto | imagenet | none | PATH
     epochs: int = 30
     source_snr: float = DEFAULT_SOURCE_SNR
     cr: float = 0.1
     builtin_per_class: int = 40
-    max_per_class: int | None = None
+    max_per_class: int | None = None  # None: the checkpoint's (20 per class when training on built-in data)
     # adaptation
     adapt_epochs: int = 30
     finetune_epochs: int = 10
@@ -77,16 +78,61 @@ class Stopped(Exception):
     pass
 
 
-def _train_source(o: UpOptions, out: Path, say) -> Path:
+IMAGENET_FILES = {"mobilenet_v2": "mobilenet_v2-b0353104.pth"}
+
+
+def find_imagenet(backbone: str, out: Path) -> Path | None:
+    """A TORCH_HOME under which torchvision finds ``backbone``'s ImageNet file offline, or None.
+
+    The torch hub cache first; else the workplace's ``../shared/weights`` next to the repository,
+    linked into ``out/torch/hub/checkpoints`` (nothing is downloaded)."""
+    import torch
+
+    name = IMAGENET_FILES.get(backbone)
+    if name is None:
+        return None
+    hub = Path(torch.hub.get_dir())
+    if (hub / "checkpoints" / name).is_file():
+        return hub.parent
+    shared = Path(__file__).resolve().parents[3] / "shared" / "weights" / name
+    if not shared.is_file():
+        return None
+    home = Path(out).resolve() / "torch"
+    ck = home / "hub" / "checkpoints"
+    ck.mkdir(parents=True, exist_ok=True)
+    link = ck / name
+    if not link.exists():
+        link.unlink(missing_ok=True)
+        link.symlink_to(shared)
+    return home
+
+
+def resolve_backbone(o: "UpOptions", out: Path) -> tuple[str, str, Path | None]:
+    """(backbone, weights, TORCH_HOME or None) of the source model ``up`` trains."""
+    if o.weights == "auto":
+        bb = o.backbone or "mobilenet_v2"
+        home = find_imagenet(bb, out)
+        if home is not None:
+            return bb, "imagenet", home
+        return o.backbone or "resnet18", "none", None
+    if o.weights == "imagenet":
+        bb = o.backbone or "mobilenet_v2"
+        return bb, "imagenet", find_imagenet(bb, out)
+    return o.backbone or "resnet18", o.weights, None
+
+
+def _train_source(o: UpOptions, out: Path, say, backbone: str, weights: str) -> Path:
     from ..config import TrainConfig
     from ..training.run import run_train
 
-    say(f"no checkpoint given: training a source model ({o.backbone}, random init, {o.epochs} epochs, "
+    what = {"none": "random init", "imagenet": "ImageNet weights"}.get(weights, weights)
+    say(f"no checkpoint given: training a source model ({backbone}, {what}, {o.epochs} epochs, "
         f"SNR {o.source_snr:g} dB) on {'the built-in data' if o.data is None else o.data} ...")
     t0 = time.perf_counter()
-    m = run_train(data=o.data, source=o.source, out=out, backbone=o.backbone, weights="none", cr=o.cr,
+    m = run_train(data=o.data, source=o.source, out=out, backbone=backbone, weights=weights, cr=o.cr,
                   snr_db=[o.source_snr] * o.devices, num_devices=o.devices,
-                  train_cfg=TrainConfig(epochs=o.epochs, seed=o.seed), max_per_class=o.max_per_class,
+                  train_cfg=TrainConfig(epochs=o.epochs, seed=o.seed),
+                  max_per_class=o.max_per_class if o.max_per_class is not None else (20 if o.data is None else None),
                   builtin_per_class=o.builtin_per_class, show_progress=False)
     tgt = ", ".join(f"{d} {a:.1%}" for d, a in m["target_accuracy"].items())
     say(f"source model: {m['source']} {m['source_accuracy']:.1%} (held out); other domains at {o.source_snr:g} dB: "
@@ -155,8 +201,19 @@ def run_up(o: UpOptions, say=print) -> dict[str, Any]:
     session = monitor = None
     t_start = time.time()
     try:
-        ckpt = Path(o.checkpoint) if o.checkpoint else _train_source(o, out / "source", say)
+        torch_home = None
+        if o.checkpoint:
+            ckpt = Path(o.checkpoint)
+            meta = read_config(ckpt)
+            if meta["system"].get("weights") == "imagenet":
+                torch_home = find_imagenet(meta["system"]["backbone"], out)
+        else:
+            backbone, weights, torch_home = resolve_backbone(o, out)
+            if torch_home is not None:
+                os.environ["TORCH_HOME"] = str(torch_home)
+            ckpt = _train_source(o, out / "source", say, backbone, weights)
         meta = read_config(ckpt)
+        mpc = o.max_per_class if o.max_per_class is not None else meta.get("max_per_class")
         K = int(meta["system"]["num_devices"])
         if K != o.devices:
             raise ValueError(f"the checkpoint has {K} devices, --devices is {o.devices}")
@@ -167,7 +224,7 @@ def run_up(o: UpOptions, say=print) -> dict[str, Any]:
         port = o.port or free_port()
         ep = f"tcp/127.0.0.1:{port}"
         key_hex = os.urandom(32).hex()
-        env = child_env(key_hex)
+        env = child_env(key_hex, {"TORCH_HOME": str(torch_home)} if torch_home else None)
         ks = KeySpace(o.system)
         common = ["--connect", ep, "--system", o.system] + (["-v"] if o.verbose else [])
         t0 = float(int(time.time()))
@@ -198,8 +255,8 @@ def run_up(o: UpOptions, say=print) -> dict[str, Any]:
                     "--stats", str(stats_dir / f"device-{k}.json"), *data_args, *common]
             if o.target:
                 args += ["--domain", o.target]
-            if o.max_per_class:
-                args += ["--max-per-class", str(o.max_per_class)]
+            if mpc:
+                args += ["--max-per-class", str(mpc)]
             if o.data is None:
                 args += ["--builtin-per-class", str(o.builtin_per_class)]
             spawn(f"device-{k}", args + list(o.extra_device_args))

@@ -108,6 +108,7 @@ def load_domains(data: str | None, domains: Sequence[str] | None, *, backbone: s
                          snr_db=[5.0] * num_devices, bits=2, num_devices=num_devices)
     sets = domain_features(folder, domains, ex, probe.cfg, cache_dir=cache_dir, max_per_class=max_per_class,
                            device=device, show_progress=show_progress)
+    load_domains.last_extractor = ex  # for methods that need the backbone again (SC-DA)
     return folder, sets, ex.identity
 
 

@@ -31,9 +31,14 @@ def _setup(data, out, task, backbone, weights, cache_dir, max_per_class, device,
     from ..pipeline import configure_torch
 
     configure_torch()
-    folder, sets, weights_id = load_domains(data, None, backbone=backbone, weights=weights, cache_dir=cache_dir,
+    from ..pipeline import open_dataset
+
+    tasks = parse_tasks([task], open_dataset(data).domains)
+    if len(tasks) != 1:
+        raise ConfigError(f"a sweep runs on one task, got {len(tasks)}")
+    (src, tgt), = tasks
+    folder, sets, weights_id = load_domains(data, [src, tgt], backbone=backbone, weights=weights, cache_dir=cache_dir,
                                             max_per_class=max_per_class, device=device, show_progress=show_progress)
-    (src, tgt), = parse_tasks([task], folder.domains)
     return folder, sets, weights_id, src, tgt, ResultStore(Path(out))
 
 

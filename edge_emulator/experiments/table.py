@@ -54,7 +54,8 @@ def run_table(*, data: str | None, out: Path, seeds: int = 3, tasks: Sequence[st
               cr: float = 0.1, snr: float = 5.0, bits: int = 2, backbone: str = "mobilenet_v2",
               weights: str = "imagenet", cache_dir: Path | None = None, max_per_class: int | None = None,
               eval_every: int = 5, plot_task: str = "photo->art_painting", device: str = "cpu",
-              show_progress: bool | None = None) -> dict:
+              show_progress: bool | None = None, report_only: bool = False) -> dict:
+    """Run (or, with ``report_only``, only summarise) the table; returns the summary written to table.json."""
     from ..config import ConfigError
     from ..pipeline import configure_torch
 
@@ -70,10 +71,14 @@ def run_table(*, data: str | None, out: Path, seeds: int = 3, tasks: Sequence[st
             raise ConfigError(f"unknown channel {c!r}; choose analog or digital")
     if seeds < 1 or epochs < 1:
         raise ConfigError("--seeds and --epochs must be >= 1")
-    folder, sets, weights_id = load_domains(data, None, backbone=backbone, weights=weights, cache_dir=cache_dir,
-                                            max_per_class=max_per_class, device=device, show_progress=show_progress)
-    domains = list(folder.domains)
+    from ..pipeline import open_dataset
+
+    domains = list(open_dataset(data).domains)
     task_list = parse_tasks(tasks, domains)
+    needed = sorted({d for st in task_list for d in st}, key=domains.index)
+    folder, sets, weights_id = load_domains(data, needed, backbone=backbone, weights=weights, cache_dir=cache_dir,
+                                            max_per_class=max_per_class, device=device, show_progress=show_progress)
+    extractor = getattr(load_domains, "last_extractor", None)
     classes = list(folder.classes)
     sources = list(dict.fromkeys(s for s, _ in task_list))
     run_methods = [m for m in methods if m == "test-d" or m in METHODS]
@@ -94,21 +99,29 @@ def run_table(*, data: str | None, out: Path, seeds: int = 3, tasks: Sequence[st
                     tgts = [t for (a, t) in task_list if a == src]
                     if "test-d" in run_methods:
                         key = f"{ch}/{src}/test-d/seed{s}"
-                        if store.get(key) is None:
-                            system, hist, secs = fit("test-d", sys_cfg, train, sets[tgts[0]], copy.deepcopy(cfg0),
-                                                     curves_target=sets[tgts[0]], curve_snr=[snr] * 4)
-                            res = {"channel": ch, "source": src, "method": "test-d", "seed": s, "seconds": secs,
-                                   "source_accuracy": accuracy_at(system, val, snr, s)[0], "targets": {},
-                                   "history": thin_history(hist["epochs"]), "curve_target": tgts[0]}
-                            for t in tgts:
-                                acc, pred = accuracy_at(system, sets[t], snr, s)
-                                res["targets"][t] = {"target_accuracy": acc, "confusion_matrix":
-                                                     confusion_matrix(pred, sets[t].y, len(classes)).tolist()}
-                            if s == 0 and src == plot_src:
+                        rec = store.get(key)
+                        todo = [t for t in tgts if rec is None or t not in rec.get("targets", {})]
+                        if todo and not report_only:
+                            # the source model does not depend on the target: trained once, saved, and
+                            # evaluated on every target asked for (now or by a later, wider run)
+                            system = store.load_model(key) if rec is not None else None
+                            if system is None:
+                                system, hist, secs = fit("test-d", sys_cfg, train, sets[tgts[0]], copy.deepcopy(cfg0),
+                                                         curves_target=sets[tgts[0]], curve_snr=[snr] * 4)
                                 store.save_model(key, system)
-                            store.put(key, res)
+                                old = rec or {}
+                                rec = {"channel": ch, "source": src, "method": "test-d", "seed": s, "seconds": secs,
+                                       "source_accuracy": accuracy_at(system, val, snr, s)[0],
+                                       "targets": dict(old.get("targets", {})),
+                                       "history": thin_history(hist["epochs"]), "curve_target": tgts[0]}
+                            for t in todo:
+                                acc, pred = accuracy_at(system, sets[t], snr, s)
+                                rec["targets"][t] = {"target_accuracy": acc, "confusion_matrix":
+                                                     confusion_matrix(pred, sets[t].y, len(classes)).tolist()}
+                            store.put(key, {k: v for k, v in rec.items() if k != "key"})
                             log_line(out, f"{key}: " + ", ".join(f"{t} {100 * v['target_accuracy']:.1f}"
-                                                                 for t, v in res["targets"].items()) + f" ({secs:.0f} s)")
+                                                                 for t, v in rec["targets"].items()) +
+                                     f" ({rec['seconds']:.0f} s)")
                         done += 1
                         bar(done, info=key)
                     for t in tgts:
@@ -116,10 +129,10 @@ def run_table(*, data: str | None, out: Path, seeds: int = 3, tasks: Sequence[st
                             if m == "test-d":
                                 continue
                             key = f"{ch}/{src}->{t}/{m}/seed{s}"
-                            if store.get(key) is None:
+                            if store.get(key) is None and not report_only:
                                 ctx = {"folder": folder, "source_domain": src, "target_domain": t,
-                                       "max_per_class": max_per_class, "cache_dir": cache_dir, "backbone": backbone,
-                                       "weights": weights}
+                                       "max_per_class": max_per_class, "cache_dir": cache_dir,
+                                       "extractor": extractor, "out": out / "scda" / f"{ch}-{src}-{t}-seed{s}"}
                                 system, hist, secs = fit(m, sys_cfg, train, sets[t], copy.deepcopy(cfg0),
                                                          curves_target=sets[t], curve_snr=[snr] * 4, context=ctx)
                                 logits = hist.pop("target_logits", None)

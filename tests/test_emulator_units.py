@@ -1,0 +1,250 @@
+"""The emulator's pure pieces, in-process and fast: frame ranges, the durable offer store, the
+rollout's version manager, the server's alignment / deadline / version rules and SNR estimate,
+the device's encoding (same prediction as the joint model), refusals of bad messages."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+from edge_emulator.config import SystemConfig
+from edge_emulator.emulator.common import FrameClock, FrameRanges, commit_signature
+from edge_emulator.models import EdgeInferenceSystem
+from edge_emulator.transport import BundleRejected, RejectCounter, WireError, encode, pack_bundle
+
+KEY = bytes(range(32))
+K, A_IN, C = 4, 32, 5
+
+
+def small_cfg(**kw) -> SystemConfig:
+    d = dict(num_classes=C, classes=[f"c{i}" for i in range(C)], num_devices=K, backbone="resnet18",
+             feature_dim=A_IN, cr=0.25, snr_db=[10.0] * K)
+    d.update(kw)
+    return SystemConfig(**d)
+
+
+def make_system(seed: int = 0, **kw) -> EdgeInferenceSystem:
+    torch.manual_seed(seed)
+    return EdgeInferenceSystem(small_cfg(**kw), None).eval()
+
+
+def feat(frame: int, k: int, z: np.ndarray, version: int = 0, label: int | None = 1, **over) -> bytes:
+    m = dict(frame=frame, device=k, version=version, t_capture=time.time(), t_send=time.time(),
+             z=z.astype(np.float32), label=label)
+    m.update(over)
+    return encode("features", **m)
+
+
+def signed_commit(version: int, switch_frame: int, sha: dict, key: bytes = KEY) -> bytes:
+    return encode("commit", version=version, switch_frame=switch_frame, sha256=sha, t=time.time(),
+                  sig=commit_signature(key, version, switch_frame, sha))
+
+
+def sha_of(bundle: bytes) -> str:
+    import json
+
+    return json.loads(msgpack.unpackb(bundle)["header"])["sha256"]
+
+
+# --------------------------------------------------------------------------- small pieces
+def test_frame_ranges_and_clock():
+    r = FrameRanges()
+    for f in [3, 4, 5, 9, 10, 7, 6, 6]:
+        r.add(f)
+    assert r.to_list() == [[3, 7], [9, 10]] and len(r) == 7 and 8 not in r and 6 in r
+    u = r.union(FrameRanges([[0, 2], [8, 8], [20, 21]]))
+    assert u.to_list() == [[0, 10], [20, 21]]
+    c = FrameClock(fps=4.0, t0=100.0)
+    assert c.frame_at(100.0) == 0 and c.frame_at(100.26) == 1 and c.time_of(8) == 102.0
+    with pytest.raises(ValueError):
+        FrameClock(fps=0)
+
+
+def test_offer_store_durable_dedup_and_torn_tail(tmp_path):
+    from edge_emulator.adapter.store import OfferStore
+
+    p = tmp_path / "offers.log"
+    s = OfferStore(p, num_devices=2, feature_dim=8)
+    rng = np.random.default_rng(0)
+    fs = {(fr, d): rng.standard_normal(8).astype(np.float32) for fr in range(5) for d in range(2)}
+    for (fr, d), f in fs.items():
+        if (fr, d) != (4, 1):
+            assert s.add(fr, d, f)
+    assert not s.add(0, 0, fs[(0, 0)])  # duplicate (frame, device)
+    assert s.num_complete == 4
+    s.close()
+    size = p.stat().st_size
+    with open(p, "ab") as fh:  # a kill in the middle of the next write
+        fh.write(b"OF\x10\x00\x00\x00garbage")
+    s2 = OfferStore(p, num_devices=2, feature_dim=8)
+    assert s2.recovered_tail_bytes > 0 and p.stat().st_size == size
+    assert s2.keys() == set(fs) - {(4, 1)}
+    x, frames = s2.samples()
+    assert x.shape == (4, 2, 8) and frames == [0, 1, 2, 3]
+    np.testing.assert_allclose(x[2, 1], fs[(2, 1)].astype(np.float16).astype(np.float32))
+    assert s2.add(4, 1, fs[(4, 1)]) and s2.num_complete == 5
+    s2.close()
+    assert OfferStore(p, 2, 8).num_complete == 5
+
+
+# --------------------------------------------------------------------------- server
+def test_server_aligns_decodes_like_the_model_and_flags_incomplete():
+    from edge_emulator.server.core import ServerCore
+
+    system = make_system()
+    rej = RejectCounter()
+    srv = ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=rej, deadline_s=0.2)
+    a = system.cfg.a_out
+    z = torch.randn(3, K, a)
+    for fr in range(2):
+        for k in range(K):
+            srv.on_features(feat(fr, k, z[fr, k].numpy(), label=fr), key_device=k)
+    for k in (0, 2, 3):  # frame 2 misses device 1
+        srv.on_features(feat(2, k, z[2, k].numpy()), key_device=k)
+    preds = srv.decode(srv.collect(timeout=0.01))
+    assert [p["frame"] for p in preds] == [0, 1] and all(p["complete"] for p in preds)
+    ref = torch.softmax(system.server_decode(z[:2]), 1).detach().numpy()
+    np.testing.assert_allclose(np.stack([p["probs"] for p in preds]), ref, atol=1e-5)
+    assert [p["label"] for p in preds] == [0, 1]
+    time.sleep(0.25)
+    late = srv.decode(srv.collect(timeout=0.01))
+    assert len(late) == 1 and late[0]["frame"] == 2 and not late[0]["complete"] and late[0]["missing"] == [1]
+    zz = z[2].clone()
+    zz[1] = 0
+    np.testing.assert_allclose(late[0]["probs"], torch.softmax(system.server_decode(zz[None]), 1)[0].detach().numpy(),
+                               atol=1e-5)
+    srv.on_features(feat(2, 1, z[2, 1].numpy()), key_device=1)  # after its frame was decoded
+    assert srv.counters["late_views"] == 1 and srv.counters["incomplete"] == 1
+    # a device that is down is not waited for
+    srv.set_alive(0, True), srv.set_alive(1, True), srv.set_alive(2, True)
+    for k in range(3):
+        srv.on_features(feat(5, k, z[0, k].numpy()), key_device=k)
+    p = srv.decode(srv.collect(timeout=0.01))
+    assert len(p) == 1 and p[0]["missing"] == [3]
+
+
+def test_server_refuses_bad_views():
+    from edge_emulator.server.core import ServerCore
+
+    system = make_system()
+    srv = ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=RejectCounter())
+    a = system.cfg.a_out
+    good = np.ones(a, np.float32)
+    srv.on_features(feat(0, 0, good), key_device=0)
+    nan = good.copy()
+    nan[3] = np.nan
+    cases = {
+        b"\xc1garbage": "not_msgpack",
+        feat(1, 0, good)[:-7]: "not_msgpack",  # truncated
+        encode("features", frame=1, device=0): "missing_field",
+        feat(1, 0, np.ones(a + 1, np.float32)): "wrong_shape",
+        feat(1, 0, nan): "non_finite",
+        feat(1, 0, good, version=7): "unknown_version",
+        feat(1, 9, good): "unknown_device",
+        feat(0, 0, good): "duplicate_view",
+        feat(10 ** 9, 0, good): "implausible_frame",
+    }
+    for payload, reason in cases.items():
+        key_dev = 9 if reason == "unknown_device" else 0
+        with pytest.raises(WireError) as e:
+            srv.on_features(payload, key_device=key_dev)
+        assert e.value.reason == reason, (reason, e.value)
+    with pytest.raises(WireError) as e:
+        srv.on_features(feat(1, 2, good), key_device=1)
+    assert e.value.reason == "device_mismatch"
+
+
+def test_snr_estimate_from_received_power():
+    from edge_emulator.server.core import SnrEstimator
+
+    est = SnrEstimator(2, window=128)
+    rng = np.random.default_rng(1)
+    for snr, k in ((0.0, 0), (-3.0, 1)):
+        for _ in range(128):
+            z = rng.standard_normal(64)
+            z /= np.sqrt(np.mean(z ** 2))  # unit power, as the compressor sends
+            zh = z + rng.standard_normal(64) * math.sqrt(10 ** (-snr / 10))
+            est.add(k, float(np.mean(zh ** 2)))
+    assert abs(est.estimate(0) - 0.0) < 0.5 and abs(est.estimate(1) + 3.0) < 0.5
+
+
+# --------------------------------------------------------------------------- rollout
+def test_rollout_switches_exactly_at_the_commit_frame_and_never_mixes_versions():
+    from edge_emulator.server.core import ServerCore
+
+    old, new = make_system(0), make_system(1)
+    rej = RejectCounter()
+    srv = ServerCore(old.cfg, old.decoder.state_dict(), key=KEY, rejects=rej, deadline_s=0.05)
+    a = old.cfg.a_out
+    bundle = pack_bundle(new.decoder.state_dict(), version=1, party="server", key=KEY)
+    # a bundle signed with another key, or with wrong shapes, or NaN: refused, nothing staged
+    bad_key = pack_bundle(new.decoder.state_dict(), version=1, party="server", key=b"x" * 32)
+    wrong = {k: torch.zeros(2, 2) for k in new.decoder.state_dict()}
+    nan = {k: v.clone().fill_(float("nan")) for k, v in new.decoder.state_dict().items()}
+    for payload, reason in ((bad_key, "bad_signature"),
+                            (pack_bundle(wrong, version=1, party="server", key=KEY), "wrong_shape"),
+                            (pack_bundle(nan, version=1, party="server", key=KEY), "non_finite"),
+                            (pack_bundle(new.decoder.state_dict(), version=1, party="device/0", key=KEY), "wrong_party")):
+        with pytest.raises(BundleRejected) as e:
+            srv.vm.on_bundle(payload)
+        assert e.value.reason == reason
+    assert srv.vm.staged is None and srv.vm.active == 0
+    assert srv.vm.on_bundle(bundle) == 1 and srv.vm.on_bundle(bundle) is None  # re-send ignored
+    with pytest.raises(WireError):  # unsigned / mis-signed commits are refused
+        srv.vm.on_commit(encode("commit", version=1, switch_frame=3, sha256={"server": sha_of(bundle)}))
+    with pytest.raises(WireError):
+        srv.vm.on_commit(signed_commit(1, 3, {"server": sha_of(bundle)}, key=b"y" * 32))
+    with pytest.raises(WireError) as e:
+        srv.vm.on_commit(signed_commit(1, 3, {"server": "0" * 64}))
+    assert e.value.reason == "commit_sha_mismatch"
+    srv.vm.on_commit(signed_commit(1, 3, {"server": sha_of(bundle)}))
+    z = torch.randn(6, K, a)
+    for fr in range(6):
+        for k in range(K):
+            v = 1 if fr >= 3 else 0
+            if fr == 4 and k == 2:
+                v = 0  # a straggler encoded with the old compressor after the switch
+            srv.on_features(feat(fr, k, z[fr, k].numpy(), version=v), key_device=k)
+    preds = {p["frame"]: p for p in srv.decode(srv.collect(timeout=0.01))}
+    assert [preds[f]["version"] for f in range(6)] == [0, 0, 0, 1, 1, 1]
+    ref_old = torch.softmax(old.server_decode(z[:3]), 1).detach().numpy()
+    ref_new = torch.softmax(new.server_decode(z[[3, 5]]), 1).detach().numpy()
+    np.testing.assert_allclose(np.stack([preds[f]["probs"] for f in range(3)]), ref_old, atol=1e-5)
+    np.testing.assert_allclose(np.stack([preds[f]["probs"] for f in (3, 5)]), ref_new, atol=1e-5)
+    assert preds[4]["mismatched"] and preds[4]["missing"] == [2] and not preds[4]["complete"]
+    assert srv.counters["mismatched"] == 1 and srv.vm.active == 1
+
+
+def test_device_encodes_like_the_joint_model_and_switches_at_the_frame():
+    from edge_emulator.device.core import DeviceCore
+    from edge_emulator.models.extractor import build_extractor
+    from edge_emulator.transport import decode
+
+    extractor, _ = build_extractor("resnet18", "none", seed=0)
+    cfg = small_cfg(feature_dim=512, cr=0.05, snr_db=[100.0] * K)
+    torch.manual_seed(0)
+    system = EdgeInferenceSystem(cfg, extractor).eval()
+    dev = DeviceCore(system, 2, key=KEY, rejects=RejectCounter(), offer_every=2)
+    view = torch.randint(0, 255, (3, 150, 150), dtype=torch.uint8)
+    feat_b, offer_b = dev.process(4, view, label=3)
+    m = decode(feat_b, "features")
+    with torch.inference_mode():
+        ref = system.compressors.devices[2](system.extractor(__import__("edge_emulator.models.extractor", fromlist=["preprocess"]).preprocess(view[None])))[0]
+    np.testing.assert_allclose(m["z"], ref.numpy(), atol=2e-2)  # 100 dB link: z_hat ~ z
+    o = decode(offer_b, "offer")
+    assert o["frame"] == 4 and o.get("label") is None and o["f"].dtype == np.float16
+    assert dev.process(5, view)[1] is None  # only every 2nd frame is offered
+    torch.manual_seed(5)
+    new = EdgeInferenceSystem(cfg, None)
+    b = pack_bundle(new.compressors.devices[2].state_dict(), version=1, party="device/2", key=KEY)
+    assert dev.vm.on_bundle(b) == 1
+    dev.vm.on_commit(signed_commit(1, 8, {"device/2": sha_of(b)}))
+    assert decode(dev.process(7, view)[0], "features")["version"] == 0
+    m8 = decode(dev.process(8, view)[0], "features")
+    assert m8["version"] == 1 and not np.allclose(m8["z"], m["z"], atol=0.1)
