@@ -63,6 +63,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", type=Path, help="a trained checkpoint (default: untrained heads)")
     ap.add_argument("--data", type=Path, help="its dataset (default: a small built-in one)")
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--keep", type=Path, help="copy each run's report, stats and logs here")
     a = ap.parse_args()
     if not (1 <= a.repeat <= 10 and 0 < a.fps <= 50):
         raise SystemExit("bounds: 1..10 repeats, fps <= 50")
@@ -79,6 +80,12 @@ def main() -> None:
         for rep in range(a.repeat):
             r = one_run(ck, data, a.fps, work / f"run{rep}")
             r["repeat"] = rep
+            if a.keep:
+                import shutil
+
+                dst = a.keep / f"run{rep}"
+                shutil.rmtree(dst, ignore_errors=True)
+                shutil.copytree(work / f"run{rep}", dst, ignore=shutil.ignore_patterns("adapter-state", "source"))
             print(f"rep {rep}: redeploy {r['redeploy_seconds']:.3f} s (publish {r.get('publish_s')} ack "
                   f"{r.get('ack_s')} switch {r.get('switch_s')}), lost {r['frames_lost']}, "
                   f"mismatched {r['mismatched_version_frames']}", file=sys.stderr, flush=True)

@@ -59,6 +59,7 @@ def one_process(ck: Path, data: Path, domain: str, threads: int, seconds: float,
     n = complete = 0
     t0 = time.perf_counter()
     warm_end = None
+    n_warm = c_warm = 0
     while n < max_frames:
         views, label = stream.views(n)
         t_cap = time.time()
@@ -70,7 +71,7 @@ def one_process(ck: Path, data: Path, domain: str, threads: int, seconds: float,
             complete += int(p["complete"])
         n += 1
         el = time.perf_counter() - t0
-        if warm_end is None and el >= 1.0:  # the first second warms up (allocations, caches)
+        if warm_end is None and (el >= 1.0 or n >= 2):  # the first frames warm up (allocations, caches)
             warm_end, n_warm, c_warm = time.perf_counter(), n, complete
         if el >= seconds + 1.0:
             break
@@ -138,6 +139,9 @@ def main() -> None:
     ap.add_argument("--backbone", default="resnet18")
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--load", type=float, default=1.5,
+                    help="devices run at LOAD x the one-process rate (above 1: flat out, if the emulator can)")
+    ap.add_argument("--threads", default="1,cores", help="torch threads of the one-process baseline runs")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     if not (1 <= a.devices <= 16 and 0 < a.seconds <= 120 and 1 <= a.repeat <= 10):
@@ -153,11 +157,16 @@ def main() -> None:
         data = generate_builtin(work / "data", per_class=8, seed=0)
         ck = make_checkpoint(work / "ckpt", num_devices=a.devices, backbone=a.backbone, data=data)
         for rep in range(a.repeat):
-            base = [one_process(ck, data, "clutter", t, a.seconds) for t in sorted({1, os.cpu_count() or 1})]
+            threads = sorted({(os.cpu_count() or 1) if t == "cores" else int(t) for t in a.threads.split(",")})
+            base = [one_process(ck, data, "clutter", t, a.seconds) for t in threads]
             t1 = max(b["fps"] for b in base)
             (work / f"emu{rep}").mkdir()
-            emu = emulator(ck, data, "clutter", a.devices, 1.5 * t1, a.seconds, work / f"emu{rep}")
-            r = {"repeat": rep, "one_process": base, "T1": t1, "emulator": emu, "ratio": round(emu["fps"] / t1, 3)}
+            emu = emulator(ck, data, "clutter", a.devices, a.load * t1, a.seconds, work / f"emu{rep}")
+            # the devices kept up with the requested rate: the emulator was not saturated, the
+            # ratio is a lower bound
+            emu["saturated"] = emu["fps"] < 0.97 * emu["fps_requested"]
+            r = {"repeat": rep, "one_process": base, "T1": t1, "emulator": emu, "ratio": round(emu["fps"] / t1, 3),
+                 "ratio_is_lower_bound": not emu["saturated"]}
             desc = ", ".join(f"{b['threads']} thr {b['fps']}" for b in base)
             print(f"rep {rep}: one process {desc} fps; "
                   f"emulator {emu['fps']} fps ({emu['incomplete']} incomplete, skipped {emu['skipped']}); "

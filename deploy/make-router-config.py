@@ -28,7 +28,8 @@ plus liveliness: each role declares tokens only under ``alive/<its role>/`` (a d
 ``alive/device/k``); server, adapter and monitor may watch every token.  A message is delivered
 only when the router allows both its ingress from the publisher and its egress to the
 subscriber, so e.g. a device cannot read another device's weights, nor publish predictions or a
-rollout.  A publisher is also told of the subscribers to its keys (zenoh's matching status).
+rollout.  Every publishing role is also told which subscriptions exist (declarations only,
+no data: a declared zenoh publisher sends only while it knows of a matching subscriber).
 Keys are relative to ``edge/<system>``; ``--system '*'`` (default) allows any system id.
 
 Stdlib only: it runs on a router host without the package installed.
@@ -85,10 +86,11 @@ def role_rules(role: str, p: str, k: int | None = None) -> list[dict]:
     rules = []
     if pub:
         rules.append(_rule(f"{name}:publish", "ingress", PUB, pub))
-        # and learn of the subscribers to those keys (publisher matching status): a subscriber's
-        # declaration is often a wildcard, which a rule must include, hence device/* here
-        interest = [key.replace(f"/device/{k}/", "/device/*/").replace(f"/device/{k}", "/device/*") for key in pub] \
-            if role == "device" else pub
+        # and learn which subscriptions exist: a declared publisher sends only while a matching
+        # subscriber is known (zenoh's write-side filtering), and the subscribers' declarations
+        # are wildcards (status/*/*, device/*/features, **) that a rule must *include*, so the
+        # declarations themselves (metadata, never data) may reach every publishing role
+        interest = [f"{p}/**"]
         rules.append(_rule(f"{name}:interest", "egress", ["declare_subscriber"], interest))
     rules.append(_rule(f"{name}:subscribe", "ingress", ["declare_subscriber"], sub))
     rules.append(_rule(f"{name}:receive", "egress", PUB, sub))

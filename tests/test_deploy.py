@@ -116,7 +116,9 @@ def test_acl_rules_cover_only_keys_of_the_key_space():
     for r in conf["access_control"]["rules"]:
         for ke in r["key_exprs"]:
             if ke.endswith("/**"):  # the watchers of liveliness, the read-only monitor, the rollout queryable
-                assert r["id"].endswith((":watch", ":watch-receive")) or r["id"].startswith(("monitor:", "adapter:serve")), r["id"]
+                assert r["id"].endswith((":watch", ":watch-receive", ":interest")) or r["id"].startswith(("monitor:", "adapter:serve")), r["id"]
+                if r["id"].endswith(":interest"):
+                    assert r["messages"] == ["declare_subscriber"] and r["flows"] == ["egress"]
                 continue
             concrete = "/".join("7" if c == "*" else c for c in ke.split("/"))
             if "/status/" in concrete:
@@ -297,12 +299,17 @@ def test_acl_allows_each_role_only_its_keys(tls_router):
         sub("monitor", KS.everything())
         sub("adapter", KS.offers_all())
         sub("adapter", KS.snr())
+        sub("adapter", f"{KS.prefix}/status/*/*")  # the processes' status messages (rollout acks)
         tokens: list[str] = []
         S["server"].liveliness().declare_subscriber(KS.alive_all(), lambda s: tokens.append(str(s.key_expr)))
         time.sleep(0.5)
         # a device's publisher learns that the server subscribes (publisher matching status)
         pub0 = S["device-0"].declare_publisher(KS.features(0))
         assert wait_for(lambda: pub0.matching_status.matching, 5)
+        # ... also when the subscription is a wider wildcard than the publisher's key
+        st0 = S["device-0"].declare_publisher(f"{KS.prefix}/status/device/0")
+        assert wait_for(lambda: st0.matching_status.matching, 5)
+        st0.put(b"status0")
 
         S["device-1"].put(KS.features(0), b"spoof")  # device 1 pretending to be device 0
         S["device-1"].put(KS.features(1), b"ok1")
@@ -325,6 +332,7 @@ def test_acl_allows_each_role_only_its_keys(tls_router):
                         and seen[f"device-0 {KS.rollout_device_all(0)}"]
                         and KS.adapter_status() in keys(f"monitor {KS.everything()}")
                         and seen[f"device-1 {KS.rollout_commit()}"]
+                        and seen[f"adapter {KS.prefix}/status/*/*"]
                         and len(tokens) >= 2, 10)
         time.sleep(0.3)
         assert sorted(seen[f"server {KS.features_all()}"]) == [(KS.features(0), b"ok0"), (KS.features(1), b"ok1")]
@@ -336,6 +344,7 @@ def test_acl_allows_each_role_only_its_keys(tls_router):
         assert (KS.predictions(), b"fake prediction") not in mon
         assert (KS.rollout_commit(), b"fake commit") not in mon
         assert seen[f"adapter {KS.snr()}"] == []  # (a session's own subscribers see its puts locally)
+        assert seen[f"adapter {KS.prefix}/status/*/*"] == [(f"{KS.prefix}/status/device/0", b"status0")]
         assert sorted(set(tokens)) == [KS.alive("adapter", "a"), KS.alive("device", 0)]
         replies = [str(r.ok.key_expr) for r in S["server"].liveliness().get(KS.alive_all(), timeout=5) if r.ok]
         assert sorted(replies) == [KS.alive("adapter", "a"), KS.alive("device", 0)]
@@ -608,11 +617,11 @@ def test_emulator_processes_over_mtls_with_access_control(certs, builtin_small, 
         spawn("adapter", tls4 / "adapter.json5", ["adapter", "--checkpoint", str(ckpt), "--connect", ep,
                                                   "--state-dir", str(tmp_path / "state"), "--data", str(builtin_small),
                                                   "--adapt-after", "12", "--epochs", "2", "--finetune-epochs", "1",
-                                                  "--stats", str(tmp_path / "adapter.json")])
+                                                  "--stats", str(tmp_path / "adapter.json"), "-v"])
         for k in range(K):
             spawn(f"device-{k}", tls4 / f"device-{k}.json5",
                   ["device", "--checkpoint", str(ckpt), "--index", str(k), "--connect", ep, "--data", str(builtin_small),
-                   "--domain", "clutter", "--fps", "4", "--t0", t0, "--duration", "150", "--wait-peers", "90",
+                   "--domain", "clutter", "--fps", "4", "--t0", t0, "--duration", "150", "--wait-peers", "90", "-v",
                    "--stats", str(tmp_path / f"device-{k}.json")])
         preds: list[dict] = []
         adapter_states: list[str] = []

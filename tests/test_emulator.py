@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from edge_emulator.emulator.common import commit_signature, status_all
+from edge_emulator.emulator.common import commit_signature
 from edge_emulator.emulator.procs import Child, child_env, wait_port
 from edge_emulator.transport import KeySpace, ZenohConfig, encode, free_port, open_session, pack_bundle
 
@@ -67,7 +67,7 @@ def test_up_end_to_end(ckpt, builtin_small, tmp_path):
     out = tmp_path / "up"
     lines: list[str] = []
     r = run_up(UpOptions(devices=4, checkpoint=ckpt, data=str(builtin_small), target="render", fps=4.0,
-                         duration=150.0, adapt_after=30, after_redeploy=15.0, snr=TARGET_SNR,
+                         duration=150.0, adapt_after=30, after_redeploy=12.0, snr=TARGET_SNR,
                          adapt_epochs=20, finetune_epochs=10, out=out, live=False, startup_timeout=240),
                say=lines.append)
     assert Path(r["report_path"]).is_file()
@@ -158,6 +158,16 @@ class Emu:
         ok = wait_for(lambda: self.all_up() and self.monitor.n_predictions() > 5, 240, 0.2)
         assert ok, self.diagnose()
 
+    def ensure_up(self) -> None:
+        """Restart whatever an earlier (failed) test left dead, so failures do not cascade."""
+        dead = [n for n, c in self.procs.items() if not c.alive()]
+        for n in dead:
+            self.start(n)
+        if dead:
+            if "router" in dead:
+                assert wait_port("127.0.0.1", self.port, 30, self.procs["router"].alive)
+            assert wait_for(self.all_up, 120), self.diagnose()
+
     def all_up(self) -> bool:
         s = self.monitor.snapshot()
         return len(s["devices_up"]) == self.K and s["server_up"] and bool(self.monitor.alive.ids("adapter"))
@@ -189,7 +199,7 @@ class Emu:
 
 
 @pytest.fixture(scope="module")
-def emu(ckpt, builtin_small, tmp_path_factory):
+def emu_system(ckpt, builtin_small, tmp_path_factory):
     e = Emu(ckpt, str(builtin_small), tmp_path_factory.mktemp("faults"))
     try:
         e.up()
@@ -198,6 +208,12 @@ def emu(ckpt, builtin_small, tmp_path_factory):
         e.stop()
         for n, c in e.procs.items():
             assert not c.alive(), f"{n} survived"
+
+
+@pytest.fixture()
+def emu(emu_system):
+    emu_system.ensure_up()
+    return emu_system
 
 
 def _predicted_since(emu: Emu, t: float) -> list[int]:
@@ -242,8 +258,9 @@ def test_garbage_on_every_key_is_refused_and_counted(emu: Emu):
 
     system, _ = load_checkpoint(emu.ckpt, with_extractor=False)
     emu.put(ks.rollout_server(5), pack_bundle(system.decoder.state_dict(), version=5, party="server", key=other))
-    emu.put(ks.rollout_device(5, 0), pack_bundle(system.compressors.devices[0].state_dict(), version=5,
-                                                  party="device/0", key=other))
+    from edge_emulator.device.core import device_state
+
+    emu.put(ks.rollout_device(5, 0), pack_bundle(device_state(system, 0), version=5, party="device/0", key=other))
     emu.put(ks.rollout_commit(), encode("commit", version=5, switch_frame=0, sha256={}, t=now,
                                         sig=commit_signature(other, 5, 0, {})))
 
@@ -270,8 +287,9 @@ def test_garbage_on_every_key_is_refused_and_counted(emu: Emu):
     assert all(c.alive() for c in emu.procs.values()), emu.diagnose()
     assert emu.status("server")["version"] == 0 and emu.status("device", "0")["version"] == 0
     assert emu.status("server").get("staged") is None
+    frames = _predicted_since(emu, t)
     with emu.monitor._lock:
-        recent = [emu.monitor.preds[f][0] for f in _predicted_since(emu, t)]
+        recent = [emu.monitor.preds[f][0] for f in frames]
     assert set(recent) == {0}
 
 
@@ -287,7 +305,7 @@ def test_device_killed_and_restarted(emu: Emu):
 
     # the server keeps decoding, flagging frames without device 2's view as incomplete
     assert wait_for(lambda: len(incomplete_without_2()) >= 5, 60), emu.diagnose()
-    assert emu.status("server")["counters"]["incomplete"] >= 5
+    assert wait_for(lambda: emu.status("server")["counters"]["incomplete"] >= 5, 10)  # its own count agrees
     emu.start("device-2")
     assert wait_for(lambda: "2" in emu.monitor.alive.ids("device"), 120), emu.diagnose()
     t_back = time.time()

@@ -5,7 +5,6 @@ the device's encoding (same prediction as the joint model), refusals of bad mess
 from __future__ import annotations
 
 import math
-import os
 import time
 
 import msgpack
@@ -228,23 +227,79 @@ def test_device_encodes_like_the_joint_model_and_switches_at_the_frame():
 
     extractor, _ = build_extractor("resnet18", "none", seed=0)
     cfg = small_cfg(feature_dim=512, cr=0.05, snr_db=[100.0] * K)
+    from edge_emulator.models.extractor import preprocess
+
     torch.manual_seed(0)
     system = EdgeInferenceSystem(cfg, extractor).eval()
+    assert system.normalizer.enabled  # random-init backbone: the source statistics standardise f
+    views = torch.randint(0, 255, (6, K, 3, 150, 150), dtype=torch.uint8)
+    with torch.inference_mode():
+        system.normalizer.fit(system.extract(views))
     dev = DeviceCore(system, 2, key=KEY, rejects=RejectCounter(), offer_every=2)
-    view = torch.randint(0, 255, (3, 150, 150), dtype=torch.uint8)
+    view = views[0, 2]
     feat_b, offer_b = dev.process(4, view, label=3)
     m = decode(feat_b, "features")
     with torch.inference_mode():
-        ref = system.compressors.devices[2](system.extractor(__import__("edge_emulator.models.extractor", fromlist=["preprocess"]).preprocess(view[None])))[0]
+        ref = system.device_compress(2, system.extractor(preprocess(view[None])))[0]
     np.testing.assert_allclose(m["z"], ref.numpy(), atol=2e-2)  # 100 dB link: z_hat ~ z
     o = decode(offer_b, "offer")
     assert o["frame"] == 4 and o.get("label") is None and o["f"].dtype == np.float16
     assert dev.process(5, view)[1] is None  # only every 2nd frame is offered
+    from edge_emulator.device.core import device_state
+
     torch.manual_seed(5)
     new = EdgeInferenceSystem(cfg, None)
-    b = pack_bundle(new.compressors.devices[2].state_dict(), version=1, party="device/2", key=KEY)
+    new.normalizer.fit(torch.randn(8, K, 512))
+    b = pack_bundle(device_state(new, 2), version=1, party="device/2", key=KEY)
+    with pytest.raises(BundleRejected):  # a bare compressor state does not fit the device's bundle layout
+        dev.vm.on_bundle(pack_bundle(new.compressors.devices[2].state_dict(), version=1, party="device/2", key=KEY))
     assert dev.vm.on_bundle(b) == 1
     dev.vm.on_commit(signed_commit(1, 8, {"device/2": sha_of(b)}))
     assert decode(dev.process(7, view)[0], "features")["version"] == 0
     m8 = decode(dev.process(8, view)[0], "features")
     assert m8["version"] == 1 and not np.allclose(m8["z"], m["z"], atol=0.1)
+
+
+def test_adapter_rollout_persists_and_a_late_party_catches_up_through_the_queryable(tmp_path):
+    """The adaptation service's rollout (signed bundles + commit, on disk) served by its queryable:
+    a device and a server that start after the commit fetch it and switch at once; a restarted
+    service still serves it. Real Zenoh sessions on loopback."""
+    from edge_emulator.adapter.core import AdapterCore
+    from edge_emulator.adapter.main import rollout_query_handler
+    from edge_emulator.cache import FeatureSet
+    from edge_emulator.emulator.common import rollout_all
+    from edge_emulator.emulator.net import fetch
+    from edge_emulator.emulator.versioning import VersionManager
+    from edge_emulator.device.core import device_state
+    from edge_emulator.transport import KeySpace, ZenohConfig, free_port, open_session, safe_callback
+
+    old, new = make_system(0), make_system(1)
+    for s in (old, new):
+        s.normalizer.fit(torch.randn(8, K, A_IN))
+    src = FeatureSet(torch.randn(12, K, A_IN), torch.arange(12) % C, "src", old.cfg.classes)
+    core = AdapterCore(old, src, tmp_path / "state", key=KEY, rejects=RejectCounter(), adapt_after=3)
+    v = core.make_rollout(new, {"snr_target": [0.0] * K, "n_target": 3})
+    core.commit(v, 40)
+    core.finish(v, time.time())
+    ks = KeySpace("units")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(ZenohConfig(mode="router", listen=[ep])) as _router, \
+            open_session(ZenohConfig(connect=[ep])) as a, open_session(ZenohConfig(connect=[ep])) as b:
+        # a restarted service: a fresh core over the same state directory serves the same rollout
+        core2 = AdapterCore(old, src, tmp_path / "state", key=KEY, rejects=RejectCounter(), adapt_after=3)
+        assert core2.state == "committed" and core2.st["published"] == 1
+        q = a.declare_queryable(rollout_all(ks), safe_callback(rollout_query_handler(core2, ks), RejectCounter()))
+        time.sleep(0.3)
+        rej = RejectCounter()
+        dstate = device_state(old, 1)
+        dev = VersionManager("device/1", KEY, {n: tuple(t.shape) for n, t in dstate.items()}, rej, initial_state=dstate)
+        srv = VersionManager("server", KEY, {n: tuple(t.shape) for n, t in old.decoder.state_dict().items()}, rej)
+        for vm, sel in ((dev, ks.rollout_device_all(1)), (srv, ks.rollout_server_all())):
+            assert fetch(b, sel, lambda p, k, vm=vm: vm.on_bundle(p), timeout=5) == 1
+            assert fetch(b, ks.rollout_commit(), lambda p, k, vm=vm: vm.on_commit(p), timeout=5) == 1
+            assert vm.version_for(39) == 0 and vm.version_for(40) == 1
+            assert vm.advance(100) == 1  # the switch frame is past: switch at the first frame
+        torch.testing.assert_close(dev.states[1]["compressor.linear.weight"], new.compressors.devices[1].linear.weight)
+        torch.testing.assert_close(srv.states[1]["net.0.weight"], new.decoder.net[0].weight)
+        assert rej.total == 0
+        q.undeclare()

@@ -28,7 +28,7 @@ def _one_thread():
 
 
 def test_generator_keeps_the_shape_at_scene_and_crop_size():
-    cfg = GanConfig()
+    cfg = GanConfig(residual=True)
     g = build_gan(cfg, seed=0)["G"].eval()
     with torch.no_grad():
         for shape in [(1, 3, 224, 224), (2, 3, cfg.crop, cfg.crop), (1, 3, 63, 70)]:
@@ -37,9 +37,10 @@ def test_generator_keeps_the_shape_at_scene_and_crop_size():
             assert y.shape == shape and y.abs().max() <= 1.0
             # the residual generator starts as the identity (up to the 0.999 clamp of atanh)
             torch.testing.assert_close(y, x.clamp(-0.999, 0.999), atol=1e-5, rtol=1e-5)
-        for plain in (ResnetGenerator(16, 2, 3, residual=False), ResnetGenerator(32, 2, 4, up="nearest")):
-            for shape in [(1, 3, 224, 224), (2, 3, 96, 96)]:
-                assert plain(torch.zeros(shape)).shape == shape
+        plain = build_gan(GanConfig(), seed=0)["G"]  # the default: plain CycleGAN generator
+        for shape in [(1, 3, 224, 224), (2, 3, cfg.crop, cfg.crop)]:
+            assert plain(torch.zeros(shape)).shape == shape
+        assert ResnetGenerator(32, 2, 4, up="nearest")(torch.zeros(2, 3, 96, 96)).shape == (2, 3, 96, 96)
     assert PatchDiscriminator(8)(torch.zeros(2, 3, 64, 64)).shape == (2, 1, 6, 6)
 
 
@@ -88,17 +89,17 @@ def test_tiny_scda_runs_end_to_end(small_task, tmp_path):
 
 
 def test_scda_is_reproducible_by_seed_and_cached(small_task, tmp_path):
-    a = _run(small_task, tmp_path, seed=1, use_cache=False)
+    a = _run(small_task, tmp_path, seed=1, cache_dir=tmp_path / "cache")  # computed, then stored
     b = _run(small_task, tmp_path, seed=1, use_cache=False)
     c = _run(small_task, tmp_path, seed=2, use_cache=False)
-    assert a["gan_history"] == [{**h, "seconds": a["gan_history"][i]["seconds"]} for i, h in enumerate(b["gan_history"])]
+    assert [{**h, "seconds": 0} for h in a["gan_history"]] == [{**h, "seconds": 0} for h in b["gan_history"]]
     assert a["predictions"] == b["predictions"] and a["target_accuracy"] == b["target_accuracy"]
+    assert a["mean_abs_change"] == b["mean_abs_change"]
     assert [h["cyc"] for h in a["gan_history"]] != [h["cyc"] for h in c["gan_history"]]
     # an identical call reads the translated features and the generator back from the cache
-    d1 = _run(small_task, tmp_path, seed=1, cache_dir=tmp_path / "cache")
-    d2 = _run(small_task, tmp_path, seed=1, cache_dir=tmp_path / "cache")
-    assert not d1["from_cache"] and d2["from_cache"]
-    assert d1["predictions"] == d2["predictions"] == a["predictions"]
+    d = _run(small_task, tmp_path, seed=1, cache_dir=tmp_path / "cache")
+    assert not a["from_cache"] and not b["from_cache"] and d["from_cache"]
+    assert d["predictions"] == a["predictions"] and d["gan_history"] == a["gan_history"]
 
 
 def test_scda_through_the_adapt_harness(builtin_small, tmp_path, monkeypatch):
@@ -116,7 +117,7 @@ def test_scda_through_the_adapt_harness(builtin_small, tmp_path, monkeypatch):
     assert m["num_scenes"]["target"] == m["per_seed"][0]["scda"]["n_target"] == 6
 
 
-def test_scda_method_in_memory(small_task):
+def test_scda_method_in_memory(small_task, tmp_path):
     from edge_emulator.adapt import AdaptConfig, run_adapt
 
     folder, ex, system, feats = small_task
@@ -126,17 +127,25 @@ def test_scda_method_in_memory(small_task):
                               snr_target=-5.0, context=ctx)
     assert hist["target_logits"].shape == (len(feats[TGT]), len(folder.classes))
     assert adapted.cfg.snr_db == [-5.0] * 4
+    # one GAN for several seeds: the second seed finds the first one's translation in the cache
+    ctx["cache_dir"] = tmp_path / "cache"
+    keys = []
+    for seed in (0, 1):
+        c = AdaptConfig(epochs=2, batch_size=8, seed=seed, extra={"gan_iters": 2, "gan": TINY_GAN, "gan_seed": 7})
+        _, h = run_adapt(feats[SRC], feats[TGT], method="sc-da", system_cfg=system.cfg, cfg=c, context=ctx)
+        keys.append((h["scda"]["cache_key"], h["scda"]["from_cache"]))
+    assert keys[0][0] == keys[1][0] and keys[1][1] and not keys[0][1]
     with pytest.raises(ValueError, match="sc-da needs"):
         run_adapt(feats[SRC], feats[TGT], method="sc-da", system_cfg=system.cfg, cfg=cfg, context={})
 
 
 def test_an_untrained_generator_leaves_the_features_unchanged(small_task):
-    """The residual G starts as the identity, so the translated path reproduces the cached features."""
+    """A residual G starts as the identity, so the translated path then reproduces the cached features."""
     from edge_emulator.adapt.scda import extract_translated_features, translate
     from edge_emulator.cache import select_samples
 
     folder, ex, system, feats = small_task
-    g = build_gan(GanConfig(**TINY_GAN), seed=0)["G"]
+    g = build_gan(GanConfig(**TINY_GAN, residual=True), seed=0)["G"]
     scenes = torch.randint(0, 256, (3, 3, 40, 40), dtype=torch.uint8)
     assert torch.equal(translate(g, scenes), scenes)
     samples = select_samples(folder.samples(TGT), 4)

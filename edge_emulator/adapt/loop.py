@@ -29,8 +29,13 @@ LossFn = Callable[..., tuple[torch.Tensor, dict[str, torch.Tensor]]]
 def joint_loop(system: nn.Module, source, target: UnlabeledSet, cfg: AdaptConfig, epochs: int, loss_fn: LossFn, *,
                extra_modules: list[nn.Module] | None = None, seed_offset: int = 0, stage: str = "",
                on_epoch: Callable[[int, dict], None] | None = None,
-               evaluate: Callable[[nn.Module], dict] | None = None) -> list[dict]:
-    """Train ``system`` (+ ``extra_modules``, e.g. a domain discriminator) on ``loss_fn``; per-epoch rows."""
+               evaluate: Callable[[nn.Module], dict] | None = None,
+               grad_clip: float | None = None) -> list[dict]:
+    """Train ``system`` (+ ``extra_modules``, e.g. a domain discriminator) on ``loss_fn``; per-epoch rows.
+
+    ``grad_clip``: clip the global gradient norm of the trained parameters to this value (None: no
+    clipping). Step 2 uses it: see ``AdaptConfig.grad_clip_s2``.
+    """
     seed = cfg.seed + seed_offset
     gen_s = torch.Generator().manual_seed(seed)
     gen_t = torch.Generator().manual_seed(seed + 7919)
@@ -39,6 +44,7 @@ def joint_loop(system: nn.Module, source, target: UnlabeledSet, cfg: AdaptConfig
     system.to(dev)
     extra_modules = [m.to(dev) for m in (extra_modules or [])]
     opt, base_lrs = make_optimizer(system, cfg, extra_modules, fused=True)
+    params = [p for g in opt.param_groups for p in g["params"]]
     bs = cfg.batch_size
     tgt_stream = infinite_indices(len(target), bs, gen_t)
     history = []
@@ -60,6 +66,9 @@ def joint_loop(system: nn.Module, source, target: UnlabeledSet, cfg: AdaptConfig
             loss, parts = loss_fn(e, logits[:ns], logits[ns:], z_hat[:ns], z_hat[ns:], y_s, x_t)
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            if grad_clip is not None:
+                gn = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+                sums["grad_norm"] = sums["grad_norm"] + gn.detach() if "grad_norm" in sums else gn.detach().clone()
             opt.step()
             with torch.no_grad():
                 for k, v in parts.items():

@@ -119,7 +119,9 @@ def step2(teacher: EdgeInferenceSystem, source, target, cfg: AdaptConfig, snr_ta
     L_2 = CE_src(student) + lambda_1 LMMD + lambda_2 masked-KD(student, teacher) on the target batch.
 
     The teacher is the step-1 model, frozen, its links at the source SNR; it labels the same
-    target batch the student sees (softly, through the confidence mask epsilon).
+    target batch the student sees (softly, through the confidence mask epsilon). The gradient
+    norm is clipped to ``cfg.grad_clip_s2`` (see AdaptConfig: step 2 diverges at very low SNR
+    otherwise).
     """
     target = unlabeled(target)
     teacher = teacher.to(cfg.device).eval()
@@ -145,7 +147,8 @@ def step2(teacher: EdgeInferenceSystem, source, target, cfg: AdaptConfig, snr_ta
                 {"ce": ce.detach(), "lmmd": u.detach(), "kd": k.detach(), "kd_kept": torch.tensor(kd.kept_fraction)})
 
     hist = joint_loop(student, source, target, cfg, e_f, loss_fn, seed_offset=1000003, stage="s2",
-                      on_epoch=(context or {}).get("on_epoch"), evaluate=_evaluator(context))
+                      on_epoch=(context or {}).get("on_epoch"), evaluate=_evaluator(context),
+                      grad_clip=cfg.grad_clip_s2)
     return student, hist
 
 

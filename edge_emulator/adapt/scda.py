@@ -18,11 +18,14 @@ What this module does, compact and on the CPU:
        L_D = 0.5 * [(D(real) - 1)^2 + D(fake)^2]        (fakes from a 50-image history pool)
 
    Generators: fully convolutional ResNet (7x7 stem, ``n_down`` stride-2 downsamplings,
-   ``n_blocks`` residual blocks, transposed convs back up, 7x7 out), instance norm, 16 base
-   channels (32 costs 3x as much to apply to every target scene on the CPU). By default the
-   generator is *residual*, ``y = tanh(atanh(x) + h(x))`` with ``h`` starting at 0: it begins as
-   the identity and learns a change of style, which a few hundred CPU iterations can give, where
-   a plain CycleGAN generator after the same budget still returns blurred, washed-out images.
+   ``n_blocks`` residual blocks, transposed convs back up, 7x7 out, tanh), instance norm, 16
+   base channels (32 costs 3x as much to apply to every target scene on the CPU).
+   ``residual=True`` (an option, not the default) makes G predict a change of its input,
+   ``y = tanh(atanh(x) + h(x))`` with ``h`` starting at 0, i.e. G starts as the identity. On PACS
+   photo -> art_painting with the default budget it stays there (mean |G(t) - t| under 0.1 grey
+   level, SC-DA accuracy equal to Test-d's: the L1 cycle / identity terms pin it), so the default
+   is the plain CycleGAN generator, which after the same budget does change the images (about 33
+   grey levels: desaturated, photo-like, blurred, with checkerboard artefacts).
    Discriminators: 70x70 PatchGAN (3 stride-2 layers). Adam 2e-4, betas (0.5, 0.999), constant
    then linearly decayed to 0 over the second half of the ``gan_iters`` iterations. Training
    samples are random ``crop`` x ``crop`` crops (with horizontal flips) of the images resized
@@ -87,14 +90,15 @@ class ResnetGenerator(nn.Module):
 
     7x7 stem, ``n_down`` stride-2 convs, ``n_blocks`` residual blocks, ``n_down`` transposed
     stride-2 convs (CycleGAN's layout; ``up="nearest"`` uses nearest upsampling + 3x3 conv instead,
-    4x the multiply-adds of those layers), 7x7 output conv. With ``residual`` the network predicts
-    a change of the input in logit space, ``y = tanh(atanh(x) + h(x))``, and its last conv starts at
-    zero, so an untrained generator is the identity (a global skip as in SimGAN / PixelDA
-    refiners); otherwise ``y = tanh(h(x))`` (plain CycleGAN). Any H, W works: sides that are not
+    4x the multiply-adds of those layers), 7x7 output conv: ``y = tanh(h(x))`` (plain CycleGAN).
+    With ``residual`` the network predicts a change of the input in logit space,
+    ``y = tanh(atanh(x) + h(x))``, and its last conv starts at zero (``reset_output``), so an
+    untrained generator is the identity (a global skip as in SimGAN / PixelDA refiners).
+    Any H, W works: sides that are not
     multiples of ``2**n_down`` are reflection-padded and the output cropped back.
     """
 
-    def __init__(self, base: int = 16, n_down: int = 2, n_blocks: int = 3, residual: bool = True,
+    def __init__(self, base: int = 16, n_down: int = 2, n_blocks: int = 3, residual: bool = False,
                  up: str = "transpose") -> None:
         super().__init__()
         if up not in ("transpose", "nearest"):
@@ -172,7 +176,7 @@ class GanConfig:
     base: int = 16  # generator channels after the stem
     n_down: int = 2
     n_blocks: int = 3
-    residual: bool = True  # G starts as the identity and learns a change of its input
+    residual: bool = False  # True: G starts as the identity and learns a change of its input
     up: str = "transpose"
     d_base: int = 32
     d_layers: int = 3  # 3: 70x70 patches; the crop must be >= 2**(d_layers + 1) + 8 or so
@@ -510,6 +514,9 @@ def scda_features(folder, source: str, target: str, extractor, *, num_devices: i
                                              num_views=num_devices, image_size=image_size, view_size=view_size,
                                              device=device, progress=progress)
         timings = {"gan_seconds": gan_s, "gan_load_seconds": load_s, **tt}
+        # float16, as the cache stores them: a cached and a fresh call (and Test-d's cached
+        # features) give the same numbers
+        fs.x = fs.x.half().float()
         fs.paths = [os.path.relpath(p, Path(folder.root).resolve()) for p in fs.paths]
         if use_cache:
             from safetensors.torch import save_file
@@ -584,7 +591,7 @@ def run_scda(folder, source: str, target: str, source_system, extractor, *, seed
              gan: GanConfig | dict | None = None, out_dir: Path | None = None, cache_dir: Path | None = None,
              use_cache: bool = True, target_features: FeatureSet | None = None, num_samples: int = 6,
              log_every: int = 50, on_iter: Callable[[int, dict], None] | None = None,
-             progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+             progress: Callable[[int, int], None] | None = None, gan_seed: int | None = None) -> dict[str, Any]:
     """SC-DA on one transfer task with an already trained source system; returns the target accuracy.
 
     Parameters
@@ -593,7 +600,7 @@ def run_scda(folder, source: str, target: str, source_system, extractor, *, seed
     source_system: the trained source ``EdgeInferenceSystem``; its compressors, channel and decoder
         are used as they are (on a deep copy; the caller's system is not modified).
     extractor: ``pipeline.Extractor`` of the source model's backbone (same backbone and weights).
-    seed: GAN init and crops, and the channel noise of the evaluation.
+    seed: GAN init and crops (unless ``gan_seed``), and the channel noise of the evaluation.
     gan_iters: the GAN's training budget (iterations of ``gan.batch_size`` crops per domain).
     image_size: the scene side (default: the system's, 224); views are cut as the system cuts them.
     snr_db_target: evaluate at this SNR (one value or one per device; default: the system's own).
@@ -614,7 +621,8 @@ def run_scda(folder, source: str, target: str, source_system, extractor, *, seed
     if cfg.classes and list(folder.classes) != list(cfg.classes):
         raise ValueError(f"dataset classes {folder.classes} differ from the source model's {cfg.classes}")
     fs, info = scda_features(folder, source, target, extractor, num_devices=cfg.num_devices, view_size=cfg.view_size,
-                             image_size=image_size or cfg.image_size, seed=seed, gan=g, max_per_class=max_per_class, device=device,
+                             image_size=image_size or cfg.image_size, seed=seed if gan_seed is None else gan_seed,
+                             gan=g, max_per_class=max_per_class, device=device,
                              cache_dir=cache_dir, use_cache=use_cache, out_dir=out_dir, num_samples=num_samples,
                              log_every=log_every, on_iter=on_iter, progress=progress)
     snr = _snr_list(snr_db_target, cfg)
@@ -641,8 +649,11 @@ def sc_da(system_cfg, source, target, cfg, *, extractor=None, context=None):
     3. The translated target scenes go through the frozen backbone and the source system at the
        target SNR; their logits are returned as ``history["target_logits"]``.
 
-    ``cfg.extra`` may hold ``gan_iters`` (default :data:`DEFAULT_GAN_ITERS`) and ``gan`` (a dict of
-    :class:`GanConfig` fields). ``context`` may hold ``extractor`` (the ``pipeline.Extractor`` of
+    ``cfg.extra`` may hold ``gan_iters`` (default :data:`DEFAULT_GAN_ITERS`), ``gan`` (a dict of
+    :class:`GanConfig` fields) and ``gan_seed``: one GAN seed for every ``--seeds`` run, so that
+    N seeds train one GAN per task (from the cache) and vary only the source system and the
+    noise; the spread over seeds then leaves the GAN's own variance out. Default: ``cfg.seed``.
+    ``context`` may hold ``extractor`` (the ``pipeline.Extractor`` of
     the cached features; otherwise one is built from the system config with seed
     ``context.get("extractor_seed", cfg.seed)``), ``cache_dir``, ``max_per_class`` and ``out``
     (where the sample grid and the generator go).
@@ -680,7 +691,7 @@ def sc_da(system_cfg, source, target, cfg, *, extractor=None, context=None):
                                        seed=ctx.get("extractor_seed", cfg.seed)), True
     fs, info = scda_features(folder, ctx["source_domain"], ctx["target_domain"], ex,
                              num_devices=system_cfg.num_devices, view_size=system_cfg.view_size,
-                             image_size=system_cfg.image_size, seed=cfg.seed, gan=g,
+                             image_size=system_cfg.image_size, seed=extra.get("gan_seed", cfg.seed), gan=g,
                              max_per_class=ctx.get("max_per_class"), device=cfg.device,
                              cache_dir=ctx.get("cache_dir"), use_cache=use_cache, out_dir=ctx.get("out"))
     # The harness scores history["target_logits"] against its own target set: same scenes, same order.

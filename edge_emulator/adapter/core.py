@@ -162,8 +162,10 @@ class AdapterCore:
         v = self.st["published"] + 1
         meta = {"snr_target": hist.get("snr_target"), "n_target": hist.get("n_target")}
         parties: dict[str, bytes] = {}
+        from ..device.core import device_state
+
         for k in range(self.K):
-            state = {n: t.detach().cpu().contiguous() for n, t in new.compressors.devices[k].state_dict().items()}
+            state = device_state(new, k)
             parties[device_party(k)] = pack_bundle(state, version=v, party=device_party(k), key=self.key, meta=meta)
         dec = {n: t.detach().cpu().contiguous() for n, t in new.decoder.state_dict().items()}
         parties["server"] = pack_bundle(dec, version=v, party="server", key=self.key, meta=meta)

@@ -6,10 +6,11 @@ what the devices offered) and to the links' SNR ``snr_target`` (one dB value per
 the edge server estimated it). The labeled ``source`` FeatureSet is the checkpoint's source
 domain (its cached backbone features). No target label exists anywhere in here.
 
-It uses the project's DASEIN method (``edge_emulator.adapt``: ``METHODS["dasein"]``, step 1 then
-step 2) when that package is importable; otherwise a minimal version of the same two steps built
-from the project's pieces (``losses.LMMDLoss``, ``losses.MaskedDistillationLoss``,
-``adapt.loop.joint_loop``):
+It calls the project's DASEIN (``edge_emulator.adapt.run_adapt(..., method="dasein")``: step 1,
+UDA at the source SNR from a seeded fresh initialisation, then step 2, KD into a student at
+``snr_target``). Only if that package cannot be imported does it fall back to a minimal version
+of the same two steps built from the project's pieces (``losses.LMMDLoss``,
+``losses.MaskedDistillationLoss``, ``adapt.loop.joint_loop``), starting from the deployed heads:
 
 * step 1 (Sec. III-C1, Algorithm 1), at the source SNR:
   ``L_1 = L_CE(source) + delta(e) * lambda * LMMD(z_hat_S, z_hat_T)``, delta the warm-up;
@@ -17,8 +18,6 @@ from the project's pieces (``losses.LMMDLoss``, ``losses.MaskedDistillationLoss`
   a copy of it the student, moved to ``snr_target``;
   ``L_2 = L_CE(source) + lambda_1 * LMMD + lambda_2 * KD_masked(p_st, p_tc)`` on the target
   samples the teacher is confident about (max p_tc > epsilon).
-
-Both start from the deployed (source-trained) heads, so few epochs suffice on the CPU.
 """
 
 from __future__ import annotations

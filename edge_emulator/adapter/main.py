@@ -45,7 +45,7 @@ class AdapterOptions:
     finetune_epochs: int = 10
     batch_size: int = 16
     seed: int = 0
-    margin_s: float = 0.25
+    margin_s: float = 0.5
     ack_timeout_s: float = 60.0
     parent_pid: int | None = None
     stats: Path | None = None
@@ -65,6 +65,29 @@ def _source_features(system, meta, data: str | None):
     fs = domain_features(folder, [source], ex, system.cfg, max_per_class=meta.get("max_per_class"),
                          show_progress=False)[source]
     return fs
+
+
+def bundle_key(ks: KeySpace, v: int, party: str) -> str:
+    return ks.rollout_server(v) if party == "server" else ks.rollout_device(v, int(party.split("/")[1]))
+
+
+def rollout_query_handler(core, ks: KeySpace):
+    """The queryable's callback on ``rollout/**``: the latest version's bundles and its commit
+    (once committed), for parties that (re)start after a rollout."""
+    def on_query(query) -> None:
+        v = core.st["published"]
+        if not v:
+            return
+        sel = query.key_expr
+        for party, blob in core.bundles(v).items():
+            k = bundle_key(ks, v, party)
+            if sel.intersects(zenoh.KeyExpr(k)):
+                query.reply(k, blob)
+        c = core.commit_payload(v)
+        if c is not None and sel.intersects(zenoh.KeyExpr(ks.rollout_commit())):
+            query.reply(ks.rollout_commit(), c)
+
+    return on_query
 
 
 def run_adapter(o: AdapterOptions) -> dict[str, Any]:
@@ -121,18 +144,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
             with st_lock:
                 statuses[(msg["role"], msg["id"])] = msg
 
-        def on_query(query) -> None:
-            v = core.st["published"]
-            if not v:
-                return
-            sel = query.key_expr
-            for party, blob in core.bundles(v).items():
-                k = ks.rollout_server(v) if party == "server" else ks.rollout_device(v, int(party.split("/")[1]))
-                if sel.intersects(zenoh.KeyExpr(k)):
-                    query.reply(k, blob)
-            c = core.commit_payload(v)
-            if c is not None and sel.intersects(zenoh.KeyExpr(ks.rollout_commit())):
-                query.reply(ks.rollout_commit(), c)
+        on_query = rollout_query_handler(core, ks)
 
         subs = [session.declare_subscriber(ks.offers_all(), safe_callback(on_offer, rt.rejects, name="offer")),
                 session.declare_subscriber(ks.snr(), safe_callback(on_snr, rt.rejects, name="snr")),
@@ -150,8 +162,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
 
         def publish_bundles(v: int) -> None:
             for party, blob in core.bundles(v).items():
-                k = ks.rollout_server(v) if party == "server" else ks.rollout_device(v, int(party.split("/")[1]))
-                publish_bundle(session, k, blob)
+                publish_bundle(session, bundle_key(ks, v, party), blob)
 
         def parties_up() -> list[tuple[str, str]]:
             out = [("server", s) for s in sorted(alive.ids("server"))]
@@ -189,7 +200,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
             if best is None:
                 return None
             f, fps = best
-            return int(math.ceil(f + max(1.0, o.margin_s * fps)))
+            return int(math.ceil(f + max(2.0, o.margin_s * fps)))  # a device may be mid-encode of the next frame
 
         while not rt.stop.is_set():
             now = time.time()

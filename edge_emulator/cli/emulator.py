@@ -12,12 +12,19 @@ from ._app import app, console, err_console, friendly, print_table
 
 DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image>; default: the data the checkpoint was trained on"
 CONNECT_HELP = "Router endpoint(s) to connect to, e.g. tcp/10.0.0.1:7447 (default tcp/127.0.0.1:7447)"
+ZENOH_CONFIG_HELP = "Extra Zenoh settings (a json5 config file, e.g. mutual TLS from deploy/gen-certs.sh); default: $EDGE_EMU_ZENOH_CONFIG"
 KEY_HELP = "Weight-signing key (hex:<hex> | text:<text> | bare); default: $EDGE_EMU_KEY"
 
 
-def _setup(role: str, pid: str, verbose: bool) -> None:
+def _setup(role: str, pid: str, verbose: bool, zenoh_config: Optional[Path] = None) -> None:
+    import os
+
     from ..emulator.common import setup_process_logging
 
+    if zenoh_config is not None:
+        if not Path(zenoh_config).is_file():
+            raise FileNotFoundError(f"zenoh config not found: {zenoh_config}")
+        os.environ["EDGE_EMU_ZENOH_CONFIG"] = str(Path(zenoh_config).resolve())
     setup_process_logging(role, pid, verbose)
 
 
@@ -33,15 +40,14 @@ def router(
     listen: str = typer.Option("tcp/127.0.0.1:7447", "--listen", help="Endpoint to listen on"),
     system: str = typer.Option("default", "--system", help="System id (key prefix edge/<system>)"),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZENOH_CONFIG_HELP),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Run the Zenoh router of the emulator (a Python session in router mode)."""
-    import threading
-
     from ..emulator.common import ProcessRuntime
     from ..transport import KeySpace, TransportError, parse_endpoint, run_router
 
-    _setup("router", "0", verbose)
+    _setup("router", "0", verbose, zenoh_config)
     parse_endpoint(listen)
     ks = KeySpace(system)
     rt = ProcessRuntime("router", "0", ks, parent_pid=parent_pid)
@@ -53,7 +59,9 @@ def router(
         console.print(f"router listening on {listen}", highlight=False)
 
     try:
-        run_router(listen, rt.stop, on_ready=ready)
+        from ..emulator.common import zenoh_extra_json5
+
+        run_router(listen, rt.stop, on_ready=ready, extra_json5=zenoh_extra_json5())
     except TransportError as exc:
         raise ValueError(str(exc)) from None
 
@@ -80,12 +88,13 @@ def device(
     insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write this process's counters to a JSON file"),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZENOH_CONFIG_HELP),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Run device k: replay the target stream, encode view k, send it over its link."""
     from ..device.main import DeviceOptions, run_device
 
-    _setup("device", str(index), verbose)
+    _setup("device", str(index), verbose, zenoh_config)
     if fps <= 0:
         raise ValueError(f"--fps must be > 0, got {fps}")
     try:
@@ -109,12 +118,13 @@ def server(
     insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write this process's counters to a JSON file"),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZENOH_CONFIG_HELP),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Run the edge server: align the K views of each frame, decode, publish predictions and SNR estimates."""
     from ..server.main import ServerOptions, run_server
 
-    _setup("server", "0", verbose)
+    _setup("server", "0", verbose, zenoh_config)
     if deadline_ms <= 0:
         raise ValueError(f"--deadline-ms must be > 0, got {deadline_ms}")
     try:
@@ -139,12 +149,13 @@ def adapter(
     finetune_epochs: int = typer.Option(10, "--finetune-epochs", help="DASEIN step-2 epochs E_f"),
     batch_size: int = typer.Option(16, "--batch-size"),
     seed: int = typer.Option(0, "--seed"),
-    margin: float = typer.Option(0.25, "--margin", help="Commit the switch this many seconds ahead of the devices"),
+    margin: float = typer.Option(0.5, "--margin", help="Commit the switch this many seconds (and at least 2 frames) ahead of the devices"),
     key: Optional[str] = typer.Option(None, "--key", help=KEY_HELP),
     insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
     no_fsync: bool = typer.Option(False, "--no-fsync", hidden=True),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write this process's counters to a JSON file"),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZENOH_CONFIG_HELP),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Run the adaptation service: collect unlabeled target features, run DASEIN, roll the new weights out."""
@@ -152,7 +163,7 @@ def adapter(
     from ..checkpoint import read_config
     from ..config import parse_snr
 
-    _setup("adapter", "0", verbose)
+    _setup("adapter", "0", verbose, zenoh_config)
     if adapt_after < 1:
         raise ValueError(f"--adapt-after must be >= 1, got {adapt_after}")
     k = int(read_config(checkpoint)["system"]["num_devices"])

@@ -1,6 +1,7 @@
 """Device k of the emulator, without any networking (the process main wires it to Zenoh).
 
-Per frame: view k of the scene -> E_SRE (the shared, frozen backbone) -> E_CCE^k (this device's
+Per frame: view k of the scene -> E_SRE (the shared, frozen backbone) -> [the source feature
+standardisation of random-init backbones, models/normalizer.py] -> E_CCE^k (this device's
 compressor, of the frame's model version) -> the device's own link (analog AWGN at its SNR, or
 the digital modem chain) -> a ``features`` envelope with the channel output ``z_hat`` as raw
 float32 bytes, the frame id, device id, model version and timestamps. Every ``offer_every``-th
@@ -28,6 +29,19 @@ from ..emulator.versioning import VersionManager
 log = logging.getLogger(__name__)
 
 
+def device_state(system: EdgeInferenceSystem, k: int) -> dict[str, torch.Tensor]:
+    """What device k's rollout bundle carries: its compressor (``compressor.*``) and, when the
+    system standardises backbone features, its slice of the statistics (``normalizer.mean`` /
+    ``normalizer.std``, [a_in]) so a device never mixes one version's statistics with another's
+    compressor."""
+    out = {f"compressor.{n}": t.detach().cpu().clone().contiguous()
+           for n, t in system.compressors.devices[k].state_dict().items()}
+    if system.normalizer.enabled:
+        out["normalizer.mean"] = system.normalizer.mean[k].detach().cpu().clone().contiguous()
+        out["normalizer.std"] = system.normalizer.std[k].detach().cpu().clone().contiguous()
+    return out
+
+
 class DeviceCore:
     def __init__(self, system: EdgeInferenceSystem, k: int, *, key: bytes, rejects, snr_db: float | None = None,
                  offer_every: int = 0, seed: int = 0) -> None:
@@ -43,7 +57,11 @@ class DeviceCore:
         self.link = system.device_link(k, self.snr_db).eval()
         self.offer_every = int(offer_every)
         torch.manual_seed(seed * 1009 + k)  # this process's channel-noise draws
-        state = {n: t.detach().clone() for n, t in self.compressor.state_dict().items()}
+        # the frozen source feature standardisation of this device (random-init backbones only)
+        self.norm = bool(system.normalizer.enabled)
+        self.mean = system.normalizer.mean[k].detach().clone()
+        self.std = system.normalizer.std[k].detach().clone()
+        state = device_state(system, k)
         self.vm = VersionManager(device_party(k), key, {n: tuple(t.shape) for n, t in state.items()}, rejects,
                                  initial_state=state, on_activate=self._load)
         self.frames = 0
@@ -51,13 +69,17 @@ class DeviceCore:
         self.last_frame: int | None = None
 
     def _load(self, version: int, state: dict) -> None:
-        self.compressor.load_state_dict(state)
+        self.compressor.load_state_dict({n[len("compressor."):]: t for n, t in state.items()
+                                         if n.startswith("compressor.")})
+        if self.norm:
+            self.mean, self.std = state["normalizer.mean"].float(), state["normalizer.std"].float()
 
     @torch.inference_mode()
     def encode_view(self, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """uint8 [3, v, v] view -> (f [a_in], z_hat [a_out]) with the active compressor."""
         f = self.extractor(preprocess(view.unsqueeze(0)))  # [1, a_in]
-        z = self.compressor(f)  # [1, a_out], unit power (tanh-bounded for digital)
+        fn = (f - self.mean) / self.std if self.norm else f
+        z = self.compressor(fn)  # [1, a_out], unit power (tanh-bounded for digital)
         z_hat = self.link(z.unsqueeze(1))[:, 0]  # the one-device link expects [B, 1, a]
         return f[0], z_hat[0]
 

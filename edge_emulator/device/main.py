@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ..transport import KeySpace, WireError, ZenohConfig, decode, device_index, load_key, safe_callback
-from ..emulator.common import FrameClock, FrameRanges, ProcessRuntime, limit_threads, rollout_all
+from ..emulator.common import FrameClock, FrameRanges, ProcessRuntime, limit_threads
 from ..emulator.net import AliveTracker, block_publisher, fetch
 
 log = logging.getLogger(__name__)

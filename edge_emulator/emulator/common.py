@@ -202,7 +202,8 @@ class ProcessRuntime:
         self._last_status = 0.0
         self._last_stats = 0.0
         self._status_lock = threading.Lock()
-        self._status_wanted = False
+        self._status_event = threading.Event()
+        self._status_thread: threading.Thread | None = None
 
     # -- signals and parent ----------------------------------------------------------------
     def install_signals(self) -> None:
@@ -219,7 +220,8 @@ class ProcessRuntime:
         while not self.stop.wait(0.5):
             try:
                 os.kill(self.parent_pid, 0)
-                gone = os.getppid() != self.parent_pid and os.getppid() == 1
+                # started by parent_pid: any other parent means we were orphaned (re-parented)
+                gone = os.getppid() != self.parent_pid
             except ProcessLookupError:
                 gone = True
             except PermissionError:
@@ -231,16 +233,30 @@ class ProcessRuntime:
 
     # -- zenoh -----------------------------------------------------------------------------
     def open(self, zcfg) -> Any:
+        import dataclasses
+
         from ..transport import open_session
 
+        import zenoh
+
+        extra = zenoh_extra_json5()
+        if extra is not None:
+            zcfg = dataclasses.replace(zcfg, extra_json5=extra)
         self.session = open_session(zcfg)
-        self._status_pub = self.session.declare_publisher(status_key(self.ks, self.role, self.id))
+        self._status_pub = self.session.declare_publisher(status_key(self.ks, self.role, self.id),
+                                                          congestion_control=zenoh.CongestionControl.BLOCK)
+        if self.status_fn is not None:
+            self.start_status_thread()
         return self.session
 
     def declare_alive(self) -> None:
         self._token = self.session.liveliness().declare_token(self.ks.alive(self.role, self.id))
 
     def close(self) -> None:
+        self.stop.set()
+        if self._status_thread is not None:
+            self._status_event.set()
+            self._status_thread.join(2.0)
         try:
             self.publish_status(force=True)
         except Exception:  # noqa: BLE001
@@ -276,10 +292,7 @@ class ProcessRuntime:
 
             payload = encode("status", role=self.role, id=self.id, t=now, pid=os.getpid(), **body)
             try:
-                import zenoh
-
-                self._status_pub.put(payload, congestion_control=zenoh.CongestionControl.BLOCK) if force else \
-                    self._status_pub.put(payload)
+                self._status_pub.put(payload)
             except Exception as exc:  # noqa: BLE001 - session closing
                 log.debug("status put failed: %s", exc)
 
@@ -298,14 +311,27 @@ class ProcessRuntime:
             log.warning("cannot write stats %s: %s", self.stats_path, exc)
 
     def request_status(self) -> None:
-        """Ask for a status message at the next tick (safe from zenoh callback threads)."""
-        self._status_wanted = True
+        """Publish a status message now, from the status thread (safe from zenoh callbacks)."""
+        self._status_event.set()
+
+    def start_status_thread(self) -> None:
+        """Status messages every ``status_period`` and at once on :meth:`request_status`,
+        whatever the main thread is busy with."""
+        def loop() -> None:
+            while not self.stop.is_set():
+                wanted = self._status_event.wait(self.status_period)
+                self._status_event.clear()
+                try:
+                    self.publish_status(force=wanted)
+                except Exception as exc:  # noqa: BLE001
+                    log.debug("status: %s", exc)
+
+        self._status_thread = threading.Thread(target=loop, name="status", daemon=True)
+        self._status_thread.start()
 
     def tick(self) -> None:
-        if self._status_wanted:
-            self._status_wanted = False
-            self.publish_status(force=True)
-        self.publish_status()
+        if self._status_thread is None:
+            self.publish_status()
         self.write_stats()
 
 
@@ -326,3 +352,14 @@ def limit_threads(n: int | None = None) -> None:
         torch.set_num_interop_threads(1)
     except RuntimeError:
         pass
+
+
+def zenoh_extra_json5() -> str | None:
+    """The json5 text of ``$EDGE_EMU_ZENOH_CONFIG`` (set by ``--zenoh-config``), or None."""
+    path = os.environ.get("EDGE_EMU_ZENOH_CONFIG")
+    if not path:
+        return None
+    try:
+        return Path(path).read_text()
+    except OSError as exc:
+        raise ValueError(f"cannot read zenoh config {path}: {exc.strerror}") from None

@@ -219,8 +219,6 @@ def run_up(o: UpOptions, say=print) -> dict[str, Any]:
             raise ValueError(f"the checkpoint has {K} devices, --devices is {o.devices}")
         link_snr = parse_snr(o.snr, K) if o.snr else list(meta["system"]["snr_db"])
         snr_target = parse_snr(o.snr_target, K) if o.snr_target else None
-        from ..transport.session import parse_endpoint  # noqa: F401  (validates below)
-
         port = o.port or free_port()
         ep = f"tcp/127.0.0.1:{port}"
         key_hex = os.urandom(32).hex()

@@ -86,7 +86,9 @@ def machine_info() -> dict[str, Any]:
         cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), "")
     except OSError:
         cpu = platform.processor()
-    return {"cpu": cpu, "cores": torch.get_num_threads(), "gpu": torch.cuda.is_available(),
+    import os
+
+    return {"cpu": cpu, "cores": os.cpu_count(), "threads": torch.get_num_threads(), "gpu": torch.cuda.is_available(),
             "torch": torch.__version__, "python": sys.version.split()[0], "platform": platform.platform()}
 
 
@@ -165,7 +167,7 @@ def received_features(system, data, snr_db, seed: int, n_max: int = 700) -> tupl
 
 
 def thin_history(hist: list[dict], keys=("stage", "epoch", "loss", "ce", "lmmd", "adv", "kd", "kd_kept",
-                                        "train_accuracy", "target_accuracy", "seconds")) -> list[dict]:
+                                        "train_accuracy", "target_accuracy", "seconds", "grad_norm")) -> list[dict]:
     return [{k: r[k] for k in keys if k in r} for r in hist]
 
 

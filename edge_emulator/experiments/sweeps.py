@@ -168,7 +168,7 @@ def summarize_snr_sweep(out, *, src, tgt, classes, sets, seeds, crs, snrs, ideal
     md = [f"# Accuracy vs target SNR, {src}→{tgt} ({channel}, source SNR {settings['snr_db_source']:g} dB, "
           f"E = {settings['epochs']}, E_f = {settings['finetune_epochs']}, mean over {seeds} seed(s))", "",
           f"Command: `{res['command']}`  ",
-          f"Machine: {res['machine']['cpu']} ({res['machine']['cores']} threads), GPU: {'yes' if res['machine']['gpu'] else 'no'}", ""]
+          f"Machine: {res['machine']['cpu']} ({res['machine']['cores']} cores, {res['machine'].get('threads', '?')} torch thread(s)), GPU: {'yes' if res['machine']['gpu'] else 'no'}", ""]
     ideal = {}
     for v in ideal_snrs:
         vals = [r["target_accuracy"] for k in range(seeds) if (r := store.get(f"snr/{channel}/ideal/snr{_fmt(v)}/seed{k}"))]
@@ -289,7 +289,7 @@ def _tradeoff(kind: str, *, data, out, task, values, snrs, seeds, epochs, finetu
     md = [f"# {kind}: DASEIN target accuracy (%), {src}→{tgt}, source SNR {snr_source:g} dB "
           f"(mean over {seeds} seed(s); at the source SNR DASEIN = DASEIN-S1)", "",
           f"Command: `{res['command']}`  ",
-          f"Machine: {res['machine']['cpu']} ({res['machine']['cores']} threads), GPU: {'yes' if res['machine']['gpu'] else 'no'}", "",
+          f"Machine: {res['machine']['cpu']} ({res['machine']['cores']} cores, {res['machine'].get('threads', '?')} torch thread(s)), GPU: {'yes' if res['machine']['gpu'] else 'no'}", "",
           f"| {xlabel} | " + " | ".join(f"{v:g} dB" for v in snrs) + " | DASEIN-S1 at " + " / ".join(f"{v:g}" for v in snrs) + " dB |",
           "|---|" + "---|" * (len(snrs) + 1)]
     for val in values:

@@ -181,7 +181,7 @@ def summarize_table(out: Path, *, classes, channels, tasks, methods, missing, se
           f"({settings['backbone']} frozen features, E = {settings['epochs']}, last epoch, mean ± std over seeds)", ""]
     md.append(f"Command: `{summary['command']}`  ")
     m = summary["machine"]
-    md.append(f"Machine: {m['cpu']} ({m['cores']} threads), GPU: {'yes' if m['gpu'] else 'no'}, torch {m['torch']}")
+    md.append(f"Machine: {m['cpu']} ({m['cores']} cores, {m.get('threads', '?')} torch thread(s)), GPU: {'yes' if m['gpu'] else 'no'}, torch {m['torch']}")
     if missing:
         md.append(f"\nNot available in this build: {', '.join(missing)} (shown as n/a).")
     for ch in channels:

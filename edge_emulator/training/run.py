@@ -33,6 +33,7 @@ def run_train(*, data: str | None, source: str | None, out: Path, backbone: str 
     SystemConfig(num_classes=len(folder.classes), num_devices=num_devices, backbone=backbone, weights=weights,
                  feature_dim=1, cr=cr, channel=channel, snr_db=snr_db, bits=bits, modulation=modulation)
     t0 = time.perf_counter()
+    torch.manual_seed(train_cfg.seed)  # compressor / decoder initialisation is reproducible by seed
     ex = make_extractor(backbone, weights, seed=train_cfg.seed)
     system = build_system(folder, ex, backbone=backbone, weights=weights, cr=cr, channel=channel, snr_db=snr_db,
                           bits=bits, num_devices=num_devices, finetune=train_cfg.finetune_backbone,
