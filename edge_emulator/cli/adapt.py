@@ -9,7 +9,7 @@ import typer
 
 from ._app import app, console, friendly, print_table, setup_logging
 
-DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image> (e.g. ../shared/data/PACS); default: the built-in dataset"
+DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image> (e.g. a PACS download); default: the built-in dataset"
 
 
 @app.command()

@@ -13,7 +13,7 @@ experiment_app = typer.Typer(no_args_is_help=True, help="The paper's table and s
                                                          "(resumable: finished units are skipped when re-run).")
 app.add_typer(experiment_app, name="experiment")
 
-DATA_HELP = "Dataset folder (e.g. ../shared/data/PACS); default: the built-in dataset"
+DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image> (e.g. a PACS download); default: the built-in dataset"
 
 
 def _floats(text: Optional[str], name: str) -> Optional[list[float]]:
