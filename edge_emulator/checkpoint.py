@@ -88,7 +88,9 @@ def load_checkpoint(path: Path, with_extractor: bool = True) -> tuple[EdgeInfere
         raise CheckpointError(f"checkpoint {path} has an invalid system config: {exc}") from None
     extractor = None
     if with_extractor:
-        extractor, _ = build_extractor(cfg.backbone, cfg.weights, seed=meta.get("extractor_seed", 0))
+        # the ImageNet variant the model was trained on, never another one
+        variant = meta.get("weights_identity") if cfg.weights == "imagenet" else None
+        extractor, _ = build_extractor(cfg.backbone, cfg.weights, seed=meta.get("extractor_seed", 0), variant=variant)
         if meta.get("extractor_file"):
             try:
                 extractor.load_state_dict(load_file(str(path / meta["extractor_file"])))

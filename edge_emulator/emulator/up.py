@@ -51,7 +51,7 @@ class UpOptions:
     snr_target: str | None = None  # DASEIN step-2 SNR override (None: the server's estimate)
     after_redeploy: float | None = None  # stop this long after the redeploy (None: run the duration)
     # source training when no checkpoint is given (fast CPU settings)
-    backbone: str | None = None  # None: mobilenet_v2 with ImageNet weights if found offline, else resnet18
+    backbone: str | None = None  # None: mobilenet_v2 with ImageNet weights when they resolve, else resnet18
     weights: str = "auto"  # auto | imagenet | none | PATH
     epochs: int = 30
     source_snr: float = DEFAULT_SOURCE_SNR
@@ -78,47 +78,36 @@ class Stopped(Exception):
     pass
 
 
-IMAGENET_FILES = {"mobilenet_v2": "mobilenet_v2-b0353104.pth"}
+#: shown when ``--weights auto`` finds no ImageNet file: the run still works, but shows nothing
+RANDOM_FEATURES_WARNING = (
+    "warning: no ImageNet weights for {bb} ({why}); this run uses random-init {fallback} features and will "
+    "NOT show adaptation (accuracy stays near chance). Install them with: pip install --no-deps {req}")
 
 
-def find_imagenet(backbone: str, out: Path) -> Path | None:
-    """A TORCH_HOME under which torchvision finds ``backbone``'s ImageNet file offline, or None.
+def resolve_backbone(o: "UpOptions", say=print) -> tuple[str, str]:
+    """(backbone, weights) of the source model ``up`` trains first.
 
-    The torch hub cache first; else the workplace's ``../shared/weights`` next to the repository,
-    linked into ``out/torch/hub/checkpoints`` (nothing is downloaded)."""
-    import torch
+    ``auto``: ``backbone`` (default mobilenet_v2) with ImageNet weights when they resolve (hub cache,
+    the pinned wheel, torchvision's download; see ``models.extractor.resolve_imagenet``), else a
+    warning and random init (resnet18 unless ``--backbone`` is given). ``imagenet``: the same lookup,
+    a one-line error when it fails."""
+    from ..models.extractor import PACKAGED_WEIGHTS, WeightsError, resolve_imagenet
 
-    name = IMAGENET_FILES.get(backbone)
-    if name is None:
-        return None
-    hub = Path(torch.hub.get_dir())
-    if (hub / "checkpoints" / name).is_file():
-        return hub.parent
-    shared = Path(__file__).resolve().parents[3] / "shared" / "weights" / name
-    if not shared.is_file():
-        return None
-    home = Path(out).resolve() / "torch"
-    ck = home / "hub" / "checkpoints"
-    ck.mkdir(parents=True, exist_ok=True)
-    link = ck / name
-    if not link.exists():
-        link.unlink(missing_ok=True)
-        link.symlink_to(shared)
-    return home
-
-
-def resolve_backbone(o: "UpOptions", out: Path) -> tuple[str, str, Path | None]:
-    """(backbone, weights, TORCH_HOME or None) of the source model ``up`` trains."""
-    if o.weights == "auto":
+    if o.weights in ("auto", "imagenet"):
         bb = o.backbone or "mobilenet_v2"
-        home = find_imagenet(bb, out)
-        if home is not None:
-            return bb, "imagenet", home
-        return o.backbone or "resnet18", "none", None
-    if o.weights == "imagenet":
-        bb = o.backbone or "mobilenet_v2"
-        return bb, "imagenet", find_imagenet(bb, out)
-    return o.backbone or "resnet18", o.weights, None
+        try:
+            found = resolve_imagenet(bb)
+        except WeightsError as exc:
+            if o.weights == "imagenet":
+                raise
+            fallback = o.backbone or "resnet18"
+            pk = PACKAGED_WEIGHTS.get(bb) or PACKAGED_WEIGHTS["mobilenet_v2"]
+            say(RANDOM_FEATURES_WARNING.format(bb=bb, why=str(exc).split(":")[0], fallback=fallback,
+                                               req=pk.requirement))
+            return fallback, "none"
+        say(f"{bb}: ImageNet weights {found.weights} from {found.origin}")
+        return bb, "imagenet"
+    return o.backbone or "resnet18", o.weights
 
 
 def _train_source(o: UpOptions, out: Path, say, backbone: str, weights: str) -> Path:
@@ -201,16 +190,10 @@ def run_up(o: UpOptions, say=print) -> dict[str, Any]:
     session = monitor = None
     t_start = time.time()
     try:
-        torch_home = None
         if o.checkpoint:
             ckpt = Path(o.checkpoint)
-            meta = read_config(ckpt)
-            if meta["system"].get("weights") == "imagenet":
-                torch_home = find_imagenet(meta["system"]["backbone"], out)
         else:
-            backbone, weights, torch_home = resolve_backbone(o, out)
-            if torch_home is not None:
-                os.environ["TORCH_HOME"] = str(torch_home)
+            backbone, weights = resolve_backbone(o, say)
             ckpt = _train_source(o, out / "source", say, backbone, weights)
         meta = read_config(ckpt)
         mpc = o.max_per_class if o.max_per_class is not None else meta.get("max_per_class")
@@ -222,7 +205,7 @@ def run_up(o: UpOptions, say=print) -> dict[str, Any]:
         port = o.port or free_port()
         ep = f"tcp/127.0.0.1:{port}"
         key_hex = os.urandom(32).hex()
-        env = child_env(key_hex, {"TORCH_HOME": str(torch_home)} if torch_home else None)
+        env = child_env(key_hex)
         ks = KeySpace(o.system)
         common = ["--connect", ep, "--system", o.system] + (["-v"] if o.verbose else [])
         t0 = float(int(time.time()))
