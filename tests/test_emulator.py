@@ -323,15 +323,15 @@ def test_adapter_killed_during_collection_loses_nothing(emu: Emu):
     victim.signal(signal.SIGKILL)
     victim.proc.wait(10)
     state = emu.root / "adapter-state"
-    from edge_emulator.adapter.store import OfferStore
+    from edge_emulator.adapter.store import OFFERS_FILE, OfferStore
 
-    # what it had collected (every record it counted was fsync-ed before counting)
-    before = OfferStore(state / "offers.log", 4, 512, readonly=True).keys()
+    # what it had collected (every record it counted was committed before counting)
+    before = OfferStore(state / OFFERS_FILE, 4, 512, readonly=True).keys()
     assert len(before) >= 8
     emu.start("adapter")
     assert wait_for(lambda: bool(emu.monitor.alive.ids("adapter")), 120), emu.diagnose()
     assert wait_for(lambda: (emu.status("adapter").get("counters") or {}).get("offers", 0) > len(before), 60)
-    after = OfferStore(state / "offers.log", 4, 512, readonly=True).keys()
+    after = OfferStore(state / OFFERS_FILE, 4, 512, readonly=True).keys()
     assert before <= after, f"lost {len(before - after)} collected samples"
 
 

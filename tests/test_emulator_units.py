@@ -65,10 +65,10 @@ def test_frame_ranges_and_clock():
         FrameClock(fps=0)
 
 
-def test_offer_store_durable_dedup_and_torn_tail(tmp_path):
+def test_offer_store_durable_dedup_and_reopen(tmp_path):
     from edge_emulator.adapter.store import OfferStore
 
-    p = tmp_path / "offers.log"
+    p = tmp_path / "offers.sqlite"
     s = OfferStore(p, num_devices=2, feature_dim=8)
     rng = np.random.default_rng(0)
     fs = {(fr, d): rng.standard_normal(8).astype(np.float32) for fr in range(5) for d in range(2)}
@@ -76,20 +76,23 @@ def test_offer_store_durable_dedup_and_torn_tail(tmp_path):
         if (fr, d) != (4, 1):
             assert s.add(fr, d, f)
     assert not s.add(0, 0, fs[(0, 0)])  # duplicate (frame, device)
-    assert s.num_complete == 4
+    assert s.num_complete == 4 and s.duplicates == 1
     s.close()
-    size = p.stat().st_size
-    with open(p, "ab") as fh:  # a kill in the middle of the next write
-        fh.write(b"OF\x10\x00\x00\x00garbage")
+    ro = OfferStore(p, 2, 8, readonly=True)
+    assert ro.keys() == set(fs) - {(4, 1)}
+    with pytest.raises(RuntimeError):
+        ro.add(4, 1, fs[(4, 1)])
+    ro.close()
     s2 = OfferStore(p, num_devices=2, feature_dim=8)
-    assert s2.recovered_tail_bytes > 0 and p.stat().st_size == size
-    assert s2.keys() == set(fs) - {(4, 1)}
+    assert s2.keys() == set(fs) - {(4, 1)} and s2.corrupt_records == 0
     x, frames = s2.samples()
     assert x.shape == (4, 2, 8) and frames == [0, 1, 2, 3]
     np.testing.assert_allclose(x[2, 1], fs[(2, 1)].astype(np.float16).astype(np.float32))
     assert s2.add(4, 1, fs[(4, 1)]) and s2.num_complete == 5
     s2.close()
     assert OfferStore(p, 2, 8).num_complete == 5
+    with pytest.raises(ValueError):  # a store of another geometry
+        OfferStore(p, 3, 8)
 
 
 # --------------------------------------------------------------------------- server
@@ -132,7 +135,8 @@ def test_server_refuses_bad_views():
     from edge_emulator.server.core import ServerCore
 
     system = make_system()
-    srv = ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=RejectCounter())
+    srv = ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=RejectCounter(),
+                     clock=FrameClock(fps=4.0, t0=time.time()))
     a = system.cfg.a_out
     good = np.ones(a, np.float32)
     srv.on_features(feat(0, 0, good), key_device=0)

@@ -1,7 +1,17 @@
 """The adaptation service, without any networking (the process main wires it to Zenoh).
 
 * collects the devices' offers into a durable :class:`~.store.OfferStore` (validated, deduped by
-  ``(frame, device)``, fsync-ed as they arrive; offers carry no label and none is stored);
+  ``(frame, device)``, committed to SQLite before they count; offers carry no label and none is
+  stored; an offer the store cannot write is refused as ``store_write_failed``);
+* reads every process's status message as the rollout's acknowledgements
+  (:meth:`AdapterCore.on_status`). The sender's role and id are those of the key it arrived on
+  (``status/<role>/<id>``, which the router's ACL lets only that party publish on); a payload
+  naming another party is refused (``status_mismatch``), as is a version that was never
+  published (``unknown_version``), a reported frame outside the adapter's frame clock +-
+  ``frame_window_s`` (``implausible_frame``), and an acknowledgement whose SHA-256 is not the
+  one of the bundle the adapter signed for that party (``ack_sha_mismatch``). The switch frame of
+  a commit comes from the adapter's own frame clock (given, or adopted from a strict majority
+  of the devices, :class:`~edge_emulator.emulator.clock.ClockVote`), never from a single report;
 * holds the labeled source feature cache (the checkpoint's source domain through
   :func:`edge_emulator.pipeline.domain_features`);
 * once ``adapt_after`` complete target samples are in, runs DASEIN (:func:`.dasein.adapt_system`:
@@ -29,10 +39,11 @@ import numpy as np
 import torch
 
 from ..cache import FeatureSet
-from ..emulator.common import commit_signature, write_json_atomic
+from ..emulator.clock import ClockVote, FrameWindow
+from ..emulator.common import FrameClock, commit_signature, write_json_atomic
 from ..models import EdgeInferenceSystem
 from ..transport import WireError, decode, device_party, encode, pack_bundle
-from .store import OfferStore
+from .store import LEGACY_FILE, OFFERS_FILE, OfferStore, StoreWriteError
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +65,7 @@ def _write_bytes_atomic(path: Path, data: bytes) -> None:
 class AdapterCore:
     def __init__(self, system: EdgeInferenceSystem, source: FeatureSet, state_dir: Path, *, key: bytes, rejects,
                  adapt_after: int = 200, snr_target: list[float] | None = None, adapt_kw: dict | None = None,
-                 fsync: bool = True) -> None:
+                 fsync: bool = True, clock: FrameClock | None = None, frame_window_s: float = 30.0) -> None:
         self.system = system
         self.cfg = system.cfg
         self.K, self.a_in = self.cfg.num_devices, self.cfg.feature_dim
@@ -65,8 +76,17 @@ class AdapterCore:
         self.adapt_after = int(adapt_after)
         self.snr_target_cfg = snr_target
         self.adapt_kw = dict(adapt_kw or {})
-        self.store = OfferStore(self.state_dir / "offers.log", self.K, self.a_in, fsync=fsync)
+        self.store = OfferStore(self.state_dir / OFFERS_FILE, self.K, self.a_in, fsync=fsync)
+        legacy = self.state_dir / LEGACY_FILE
+        if legacy.exists():  # the offer log of earlier versions: imported once, then kept aside
+            self.store.import_legacy_log(legacy)
+            os.replace(legacy, legacy.with_name(LEGACY_FILE + ".imported"))
         self._lock = threading.Lock()
+        self.frame_window_s = float(frame_window_s)
+        self.clock_given = clock is not None
+        self.window: FrameWindow | None = FrameWindow(clock, frame_window_s) if clock is not None else None
+        self.clock_vote = ClockVote(self.K)
+        self.statuses: dict[tuple[str, str], dict] = {}
         self.snr_est: list[float] | None = None
         self.snr_est_t = 0.0
         self.progress = 0.0
@@ -116,7 +136,96 @@ class AdapterCore:
         if not 0 <= version <= self.st["published"]:
             raise WireError("unknown_version", f"model version {version} was never published")
         # msg.get("label") is never read: adaptation is label-free
-        return self.store.add(frame, k, f)
+        try:
+            return self.store.add(frame, k, f)
+        except StoreWriteError as exc:  # disk full / I/O error: nothing stored, nothing acknowledged
+            raise WireError("store_write_failed", str(exc)) from None
+
+    # -- status messages: the rollout's acknowledgements -------------------------------------
+    def _party(self, role: str, pid: str) -> str | None:
+        if role == "server":
+            return "server"
+        if role == "device" and pid.isdigit() and 0 <= int(pid) < self.K:
+            return device_party(int(pid))
+        return None
+
+    def clock(self) -> FrameWindow | None:
+        with self._lock:
+            return self.window
+
+    def on_status(self, payload: Any, key_role: str, key_id: str, now: float | None = None) -> dict:
+        """File one status message that arrived on ``status/<key_role>/<key_id>``; WireError
+        (counted by the caller) when it is refused. Returns the decoded message."""
+        now = time.time() if now is None else now
+        msg = decode(payload, "status")
+        if (msg["role"], msg["id"]) != (key_role, key_id):
+            raise WireError("status_mismatch", f"status of {msg['role']}/{msg['id']} on {key_role}/{key_id}'s key")
+        if key_role == "device" and self._party(key_role, key_id) is None:
+            raise WireError("unknown_device", f"device {key_id!r} is not one of the {self.K} devices")
+        published = self.st["published"]
+        for field in ("version", "staged"):
+            v = msg.get(field)
+            if v is not None and not 0 <= v <= published:
+                raise WireError("unknown_version", f"{key_role}/{key_id} reports {field} {v}; published: {published}")
+        if key_role == "device":  # its clock's vote (before the frame check: the vote decides the clock)
+            self.clock_vote.report(int(key_id), msg.get("fps"), msg.get("t0"))
+            c = self.clock_vote.clock()
+            with self._lock:
+                if not self.clock_given and c is not None and (self.window is None or self.window.clock != c):
+                    log.info("frame clock from the devices: fps %g, t0 %.3f", c.fps, c.t0)
+                    self.window = FrameWindow(c, self.frame_window_s)
+        win = self.clock()
+        if msg.get("frame") is not None:
+            if msg["frame"] < 0:
+                raise WireError("implausible_frame", f"{key_role}/{key_id} reports frame {msg['frame']}")
+            if win is not None and key_role in ("device", "server"):
+                # a party's last frame may be old (stopped, idle) but never ahead of the clock
+                cur = win.now_frame(now)
+                if msg["frame"] > cur + win.window_frames:
+                    raise WireError("implausible_frame", f"{key_role}/{key_id} reports frame {msg['frame']}, "
+                                    f"the clock is at {cur}")
+        party = self._party(key_role, key_id)
+        if party is not None:  # an acknowledgement must name the bundle the adapter signed
+            sha = lambda v: self.st["rollouts"].get(v, {}).get("sha256", {}).get(party)  # noqa: E731
+            if msg["version"] > 0 and msg.get("active_sha") != sha(msg["version"]):
+                raise WireError("ack_sha_mismatch", f"{party} runs version {msg['version']} with another bundle")
+            if msg.get("staged") is not None and msg.get("staged_sha") != sha(msg["staged"]):
+                raise WireError("ack_sha_mismatch", f"{party} staged version {msg['staged']} with another bundle")
+        msg["t_recv"] = now
+        with self._lock:
+            self.statuses[(key_role, key_id)] = msg
+        return msg
+
+    def acknowledged(self, v: int, parties: list[tuple[str, str]], need_active: bool) -> tuple[bool, float | None]:
+        """Whether every party in ``parties`` (``(role, id)``, the server among them) reported
+        version ``v`` staged (or active when ``need_active``) with its bundle's SHA-256; and
+        the latest switch time among them."""
+        if not any(r == "server" for r, _ in parties):
+            return False, None
+        want = self.st["rollouts"].get(v, {}).get("sha256", {})
+        last = None
+        with self._lock:
+            for role, pid in parties:
+                s = self.statuses.get((role, pid))
+                party = self._party(role, pid)
+                if s is None or party is None or want.get(party) is None:
+                    return False, None
+                if s["version"] == v and s.get("active_sha") == want[party]:
+                    last = max(last or 0.0, s.get("switched_at") or 0.0)
+                    continue
+                if need_active or s.get("staged") != v or s.get("staged_sha") != want[party]:
+                    return False, None
+        return True, last
+
+    def switch_frame(self, margin_s: float, now: float | None = None) -> int | None:
+        """The commit's switch frame: ``margin_s`` seconds (and at least 2 frames) ahead of the
+        adapter's frame clock; None while the adapter has no clock."""
+        win = self.clock()
+        if win is None:
+            return None
+        now = time.time() if now is None else now
+        fps = win.clock.fps
+        return win.now_frame(now) + 1 + int(math.ceil(max(2.0, margin_s * fps)))
 
     def on_snr(self, payload: Any) -> None:
         msg = decode(payload, "snr")

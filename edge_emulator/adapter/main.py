@@ -8,14 +8,16 @@ publishes ``adapter/status``, the bundles ``rollout/<v>/device/<k>`` and ``rollo
 declares ``alive/adapter/<id>``.
 
 Rollout: publish the bundles, wait until the server and every device that is up report the
-new version staged (re-publishing every 2 s), then commit at a switch frame ``margin`` seconds
-ahead of the devices' clock, re-publish the commit until every party reports the switch.
+new version staged with the SHA-256 of the bundle signed for them (re-publishing every 2 s),
+then commit at a switch frame ``margin`` seconds ahead of the adapter's frame clock (``--fps`` /
+``--t0``, else the clock a strict majority of the devices announce), re-publish the commit until
+every party reports the switch (again with its bundle's SHA-256). Who a status message is from
+is read from its key, never from its payload (:meth:`.core.AdapterCore.on_status`).
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -24,8 +26,8 @@ from typing import Any
 
 import zenoh
 
-from ..transport import KeySpace, ZenohConfig, decode, device_index, device_party, encode, load_key, publish_bundle, safe_callback
-from ..emulator.common import ProcessRuntime, limit_threads, rollout_all, status_all
+from ..transport import KeySpace, ZenohConfig, device_index, encode, load_key, publish_bundle, safe_callback
+from ..emulator.common import FrameClock, ProcessRuntime, limit_threads, rollout_all, status_all, status_key_party
 from ..emulator.net import AliveTracker, block_publisher
 
 log = logging.getLogger(__name__)
@@ -47,6 +49,9 @@ class AdapterOptions:
     seed: int = 0
     margin_s: float = 0.5
     ack_timeout_s: float = 60.0
+    fps: float | None = None  # the shared frame clock (with t0); None: adopted from the devices
+    t0: float | None = None
+    frame_window_s: float = 30.0
     parent_pid: int | None = None
     stats: Path | None = None
     insecure_dev_key: bool = False
@@ -99,24 +104,24 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
     rt.install_signals()
     key = load_key(o.key, allow_insecure_default=o.insecure_dev_key)
     limit_threads(o.threads)
+    if (o.fps is None) != (o.t0 is None):
+        raise ValueError("give both --fps and --t0 (the devices' frame clock), or neither")
     system, meta = load_checkpoint(o.checkpoint, with_extractor=True)
     source = _source_features(system, meta, o.data)
     system.extractor = None
     core = AdapterCore(system, source, o.state_dir, key=key, rejects=rt.rejects, adapt_after=o.adapt_after,
                        snr_target=o.snr_target, fsync=o.fsync,
+                       clock=FrameClock(o.fps, o.t0) if o.fps is not None else None, frame_window_s=o.frame_window_s,
                        adapt_kw={"epochs": o.epochs, "finetune_epochs": o.finetune_epochs,
                                  "batch_size": o.batch_size, "seed": o.seed})
     K = core.K
-    statuses: dict[tuple[str, str], dict] = {}
-    st_lock = threading.Lock()
     train_box: dict[str, Any] = {}
 
     def status() -> dict[str, Any]:
         v = core.st["published"]
         r = core.st["rollouts"].get(v, {}) if v else {}
         return {"state": core.state, "version": core.st["version"], "staged": v if v > core.st["version"] else None,
-                "counters": {"offers": core.store.records, "samples": core.store.num_complete,
-                             "duplicates": core.store.duplicates, "adapt_after": core.adapt_after},
+                "counters": {**core.store.counters(), "adapt_after": core.adapt_after},
                 "info": {"progress": core.progress, "snr_estimate": core.snr_est, "published": v,
                          "switch_frame": r.get("switch_frame"), "trained_at": r.get("trained_at"),
                          "switched_at": r.get("switched_at"), "redeploy_seconds": r.get("redeploy_seconds"),
@@ -140,9 +145,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
             core.on_snr(sample.payload)
 
         def on_status(sample) -> None:
-            msg = decode(sample.payload, "status")
-            with st_lock:
-                statuses[(msg["role"], msg["id"])] = msg
+            core.on_status(sample.payload, *status_key_party(ks, sample.key_expr))
 
         on_query = rollout_query_handler(core, ks)
 
@@ -170,37 +173,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
             return out
 
         def reported(v: int, need_active: bool) -> tuple[bool, float | None]:
-            up = parties_up()
-            if not any(r == "server" for r, _ in up):
-                return False, None
-            with st_lock:
-                last = None
-                for p in up:
-                    s = statuses.get(p)
-                    if s is None:
-                        return False, None
-                    if s["version"] >= v:
-                        last = max(last or 0.0, s.get("switched_at") or 0.0)
-                        continue
-                    if need_active or s.get("staged") != v:
-                        return False, None
-                    party = "server" if p[0] == "server" else device_party(int(p[1]))
-                    if s.get("staged_sha") != core.st["rollouts"][v]["sha256"].get(party):
-                        return False, None
-            return True, last
-
-        def device_frame_now() -> int | None:
-            now, best = time.time(), None
-            with st_lock:
-                for (role, _), s in statuses.items():
-                    if role == "device" and s.get("frame") is not None and s.get("fps"):
-                        f = s["frame"] + (now - s["t"]) * s["fps"]
-                        fps = s["fps"]
-                        best = max(best or (f, fps), (f, fps))
-            if best is None:
-                return None
-            f, fps = best
-            return int(math.ceil(f + max(2.0, o.margin_s * fps)))  # a device may be mid-encode of the next frame
+            return core.acknowledged(v, parties_up(), need_active)
 
         while not rt.stop.is_set():
             now = time.time()
@@ -232,7 +205,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
             elif state == "rolling_out":
                 v = core.st["published"]
                 ok, _ = reported(v, need_active=False)
-                frame = device_frame_now()
+                frame = core.switch_frame(o.margin_s)
                 if ok and frame is not None:
                     core.st["rollouts"][v]["acked_at"] = now
                     pub_commit.put(core.commit(v, frame))

@@ -1,24 +1,41 @@
 """Durable store of the offered target features (the adaptation service's collection).
 
-One append-only file ``offers.log``; every accepted offer is one record, written, flushed and
-``fsync``-ed before it counts as collected, so a restart (even after SIGKILL) loses no collected
-sample. Record layout::
+One SQLite database (``sqlite3``, standard library) in WAL mode, one row per accepted offer::
 
-    b"OF" | u32 length | u32 crc32(body) | body
+    offers(seq INTEGER PRIMARY KEY, frame, device, f BLOB, crc, t)   UNIQUE(frame, device)
 
-``body`` is msgpack ``{"frame": int, "device": int, "dtype": "float16", "f": bytes}``. Opening
-the store replays the file; a torn or corrupt tail (a kill in the middle of a write) fails the
-length / CRC check and is cut off. Samples are deduplicated by ``(frame, device)``. A target
-*sample* is a frame for which all K devices' features are in: ``[K, a_in]``. No label is ever
-stored.
+``f`` is the feature as little-endian float16 bytes; ``crc`` is a CRC-32 of
+``(frame, device, f)``, checked whenever a row is read. No label is ever stored.
+
+* **Durability.** :meth:`OfferStore.add` returns True only once the row's transaction has
+  committed. With ``fsync=True`` (the default) the database runs ``synchronous=FULL``: in WAL
+  mode that syncs the write-ahead log at every commit, so an acknowledged offer survives a
+  SIGKILL *and* an OS crash or power loss (one fsync per offer; the emulator's offer rate is a
+  few dozen a second). ``fsync=False`` runs ``synchronous=NORMAL``: still safe against a killed
+  process, but the last commits may be lost on a power failure.
+* **Failed writes.** A write that fails (disk full, I/O error) is rolled back by SQLite, counted
+  in ``write_errors`` and reported as :class:`StoreWriteError`; nothing is acknowledged and no
+  earlier record is touched. Once space is free again writes go on.
+* **Damage.** Opening the store reads every row: a row whose checksum or size is wrong is
+  dropped and counted (``corrupt_records``), and only that row is lost; the others are kept. If
+  SQLite itself reports a damaged page, the rows it can still read are copied into a fresh
+  database (the damaged file is kept beside it as ``*.damaged-<time>``) and the unreadable rows
+  are counted as corrupt.
+
+Samples are deduplicated by ``(frame, device)``. A target *sample* is a frame for which all K
+devices' features are in: ``[K, a_in]``, in the order the samples completed.
+:meth:`OfferStore.import_legacy_log` reads the offer log of earlier versions (``offers.log``),
+skipping damaged records and resynchronising on the next valid one.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import sqlite3
 import struct
 import threading
+import time
 import zlib
 from pathlib import Path
 
@@ -27,8 +44,31 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-MAGIC = b"OF"
-_HEAD = struct.Struct("<2sII")
+OFFERS_FILE = "offers.sqlite"  # the store's file name inside the adaptation service's state directory
+LEGACY_FILE = "offers.log"  # the hand-made log of earlier versions (imported once)
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS offers (
+    seq INTEGER PRIMARY KEY,
+    frame INTEGER NOT NULL,
+    device INTEGER NOT NULL,
+    f BLOB NOT NULL,
+    crc INTEGER NOT NULL,
+    t REAL NOT NULL,
+    UNIQUE (frame, device)
+);
+CREATE TABLE IF NOT EXISTS meta (k TEXT PRIMARY KEY, v TEXT NOT NULL);
+"""
+_CHUNK = 512
+_WAL_PAGES = 128  # checkpoint the write-ahead log every 128 pages (512 KiB)
+
+
+class StoreWriteError(OSError):
+    """An offer could not be written (disk full, I/O error); it was not stored."""
+
+
+def row_crc(frame: int, device: int, blob: bytes) -> int:
+    return zlib.crc32(struct.pack("<qq", int(frame), int(device)) + bytes(blob))
 
 
 class OfferStore:
@@ -37,88 +77,201 @@ class OfferStore:
         self.path = Path(path)
         self.K, self.a_in = int(num_devices), int(feature_dim)
         self.fsync = fsync
+        self.readonly = readonly
         self._lock = threading.Lock()
-        self._frames: dict[int, dict[int, np.ndarray]] = {}
+        self._have: dict[int, int] = {}  # frame -> bit mask of the devices whose offer is stored
         self._complete: list[int] = []
         self.records = 0
         self.duplicates = 0
-        self.recovered_tail_bytes = 0
-        self.readonly = readonly
-        self._fh = None
+        self.corrupt_records = 0
+        self.write_errors = 0
+        self.rebuilt_from: Path | None = None
+        self._conn: sqlite3.Connection | None = None
+        if readonly and not self.path.exists():
+            return
         if not readonly:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._conn = self._connect()
         self._replay()
-        if not readonly:
-            self._fh = open(self.path, "ab", buffering=0)
 
-    # -- replay ------------------------------------------------------------------------------
-    def _replay(self) -> None:
-        if not self.path.exists():
-            return
-        data = self.path.read_bytes()
-        off = good = 0
-        while off + _HEAD.size <= len(data):
-            magic, n, crc = _HEAD.unpack_from(data, off)
-            body = data[off + _HEAD.size: off + _HEAD.size + n]
-            if magic != MAGIC or len(body) != n or zlib.crc32(body) != crc:
-                break
+    # -- open --------------------------------------------------------------------------------
+    def _connect(self) -> sqlite3.Connection:
+        if self.readonly:
+            conn = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True, timeout=30,
+                                   isolation_level=None, check_same_thread=False)
+            return conn
+        conn = sqlite3.connect(str(self.path), timeout=30, isolation_level=None, check_same_thread=False)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute(f"PRAGMA synchronous={'FULL' if self.fsync else 'NORMAL'}")
+        conn.execute(f"PRAGMA wal_autocheckpoint={_WAL_PAGES}")  # keeps the write-ahead log small
+        conn.executescript(_SCHEMA)
+        for k, v in (("num_devices", self.K), ("feature_dim", self.a_in)):
+            row = conn.execute("SELECT v FROM meta WHERE k = ?", (k,)).fetchone()
+            if row is None:
+                conn.execute("INSERT INTO meta(k, v) VALUES (?, ?)", (k, str(v)))
+            elif int(row[0]) != v:
+                conn.close()
+                raise ValueError(f"offer store {self.path} holds {k} = {row[0]}, expected {v}")
+        return conn
+
+    def _good(self, frame, device, blob, crc) -> bool:
+        return (isinstance(frame, int) and isinstance(device, int) and isinstance(blob, bytes)
+                and 0 <= device < self.K and len(blob) == 2 * self.a_in and row_crc(frame, device, blob) == crc)
+
+    def _scan(self) -> tuple[list[tuple], list[int], bool]:
+        """(good rows (seq, frame, device), seqs of bad rows, whether SQLite reported damage)."""
+        conn = self._conn
+        good, bad, damaged = [], [], False
+        try:
+            hi = conn.execute("SELECT max(seq) FROM offers").fetchone()[0] or 0
+        except sqlite3.DatabaseError:
+            hi, damaged = None, True
+        last = 0
+        while True:
             try:
-                rec = msgpack.unpackb(body, raw=False)
-                f = np.frombuffer(rec["f"], dtype=np.dtype(rec["dtype"]).newbyteorder("<")).astype(np.float16)
-                if f.shape != (self.a_in,):
-                    raise ValueError("feature size")
-                self._add(int(rec["frame"]), int(rec["device"]), f)
-            except Exception as exc:  # noqa: BLE001
-                log.warning("offer store %s: bad record at byte %d (%s); cutting the tail", self.path, off, exc)
-                break
-            off += _HEAD.size + n
-            good = off
-        if good < len(data) and not self.readonly:
-            self.recovered_tail_bytes = len(data) - good
-            log.warning("offer store %s: dropped a torn tail of %d bytes", self.path, len(data) - good)
-            with open(self.path, "r+b") as fh:
-                fh.truncate(good)
-                fh.flush()
-                os.fsync(fh.fileno())
+                rows = conn.execute("SELECT seq, frame, device, f, crc FROM offers WHERE seq > ? ORDER BY seq LIMIT ?",
+                                    (last, _CHUNK)).fetchall()
+            except sqlite3.DatabaseError:  # a damaged page: probe the rows one by one past it
+                damaged = True
+                rows, misses, s = [], 0, last
+                limit = hi if hi is not None else last + 1_000_000
+                while s < limit and len(rows) < _CHUNK and misses < 100_000:
+                    s += 1
+                    try:
+                        r = conn.execute("SELECT seq, frame, device, f, crc FROM offers WHERE seq = ?", (s,)).fetchone()
+                    except sqlite3.DatabaseError:
+                        bad.append(s)
+                        misses += 1
+                        continue
+                    if r is None:
+                        misses += 1
+                    else:
+                        rows.append(r)
+                        misses = 0
+                if not rows:
+                    break
+                last = s
+            else:
+                if not rows:
+                    break
+                last = rows[-1][0]
+            for seq, frame, device, blob, crc in rows:
+                if self._good(frame, device, blob, crc):
+                    good.append((seq, frame, device))
+                else:
+                    bad.append(seq)
+        return good, bad, damaged
+
+    def _replay(self) -> None:
+        good, bad, damaged = self._scan()
+        self.corrupt_records = len(bad)
+        if bad:
+            log.warning("offer store %s: %d damaged record(s) dropped (seq %s), %d kept", self.path, len(bad),
+                        bad[:10], len(good))
+        if not self.readonly and damaged:
+            self._rebuild([s for s, _, _ in good])
+        elif not self.readonly and bad:
+            self._conn.executemany("DELETE FROM offers WHERE seq = ?", [(s,) for s in bad])
+        for _, frame, device in good:
+            self._index(frame, device)
         log.info("offer store %s: %d records, %d complete samples", self.path, self.records, len(self._complete))
 
-    def _add(self, frame: int, device: int, f: np.ndarray) -> bool:
-        views = self._frames.setdefault(frame, {})
-        if device in views:
-            self.duplicates += 1
+    def _rebuild(self, seqs: list[int]) -> None:
+        """Copy the readable rows into a fresh database and swap it in (keeps the damaged file)."""
+        tmp = self.path.with_name(self.path.name + ".rebuild")
+        for p in (tmp, Path(f"{tmp}-wal"), Path(f"{tmp}-shm")):
+            p.unlink(missing_ok=True)
+        new = sqlite3.connect(str(tmp), isolation_level=None)
+        new.executescript(_SCHEMA)
+        new.execute("BEGIN")
+        new.executemany("INSERT INTO meta(k, v) VALUES (?, ?)", [("num_devices", str(self.K)),
+                                                                 ("feature_dim", str(self.a_in))])
+        for s in seqs:
+            r = self._conn.execute("SELECT seq, frame, device, f, crc, t FROM offers WHERE seq = ?", (s,)).fetchone()
+            new.execute("INSERT INTO offers(seq, frame, device, f, crc, t) VALUES (?, ?, ?, ?, ?, ?)", r)
+        new.execute("COMMIT")
+        new.close()
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        self._conn.close()
+        self.rebuilt_from = self.path.with_name(f"{self.path.name}.damaged-{int(time.time())}")
+        os.replace(self.path, self.rebuilt_from)
+        for suffix in ("-wal", "-shm"):
+            Path(f"{self.path}{suffix}").unlink(missing_ok=True)
+        os.replace(tmp, self.path)
+        dfd = os.open(self.path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+        log.warning("offer store %s: damaged database rebuilt from %d readable rows (damaged copy: %s)",
+                    self.path, len(seqs), self.rebuilt_from)
+        self._conn = self._connect()
+
+    def _index(self, frame: int, device: int) -> bool:
+        mask = self._have.get(frame, 0)
+        bit = 1 << device
+        if mask & bit:
             return False
-        views[device] = f
+        mask |= bit
+        self._have[frame] = mask
         self.records += 1
-        if len(views) == self.K:
+        if mask == (1 << self.K) - 1:
             self._complete.append(frame)
         return True
 
     # -- API ---------------------------------------------------------------------------------
     def has(self, frame: int, device: int) -> bool:
         with self._lock:
-            return device in self._frames.get(frame, {})
+            return bool(self._have.get(frame, 0) >> device & 1)
 
     def add(self, frame: int, device: int, f: np.ndarray) -> bool:
-        """Persist one offer (durably) unless (frame, device) is already in; True if new."""
+        """Persist one offer unless (frame, device) is already in; True if new.
+
+        True means committed (durably, see the module docstring). A failed write raises
+        :class:`StoreWriteError` and stores nothing."""
+        frame, device = int(frame), int(device)
+        if not 0 <= device < self.K:
+            raise ValueError(f"device {device} outside 0..{self.K - 1}")
         f16 = np.ascontiguousarray(f, dtype=np.float16)
         if f16.shape != (self.a_in,):
             raise ValueError(f"feature of shape {f16.shape}, expected ({self.a_in},)")
-        body = msgpack.packb({"frame": int(frame), "device": int(device), "dtype": "float16",
-                              "f": f16.astype("<f2").tobytes()}, use_bin_type=True)
-        if self._fh is None:
+        if self.readonly or self._conn is None:
             raise RuntimeError("the offer store was opened read-only")
+        blob = f16.astype("<f2").tobytes()
         with self._lock:
-            if device in self._frames.get(frame, {}):
+            if self._have.get(frame, 0) >> device & 1:
                 self.duplicates += 1
                 return False
-            self._fh.write(_HEAD.pack(MAGIC, len(body), zlib.crc32(body)) + body)
-            if self.fsync:
-                os.fsync(self._fh.fileno())
-            return self._add(int(frame), int(device), f16)
+            row = (frame, device, blob, row_crc(frame, device, blob), time.time())
+            try:
+                try:
+                    self._conn.execute("INSERT INTO offers(frame, device, f, crc, t) VALUES (?, ?, ?, ?, ?)", row)
+                except sqlite3.OperationalError:
+                    # disk full or I/O error: the statement was rolled back. Move the write-ahead
+                    # log into the database (its space is reused then) and try once more.
+                    self._checkpoint()
+                    self._conn.execute("INSERT INTO offers(frame, device, f, crc, t) VALUES (?, ?, ?, ?, ?)", row)
+            except sqlite3.IntegrityError:  # on disk already (another writer): not ours to count twice
+                self.duplicates += 1
+                return False
+            except sqlite3.Error as exc:
+                self.write_errors += 1
+                if self.write_errors == 1 or self.write_errors % 100 == 0:
+                    log.warning("offer store %s: write failed (%s); %d failed writes so far", self.path, exc,
+                                self.write_errors)
+                raise StoreWriteError(f"offer ({frame}, {device}) not stored: {exc}") from None
+            return self._index(frame, device)
+
+    def _checkpoint(self) -> None:
+        try:
+            self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()
+        except sqlite3.Error as exc:
+            log.debug("offer store %s: checkpoint failed: %s", self.path, exc)
 
     def keys(self) -> set[tuple[int, int]]:
         with self._lock:
-            return {(fr, d) for fr, v in self._frames.items() for d in v}
+            return {(fr, d) for fr, m in self._have.items() for d in range(self.K) if m >> d & 1}
 
     @property
     def num_complete(self) -> int:
@@ -126,15 +279,79 @@ class OfferStore:
             return len(self._complete)
 
     def samples(self, limit: int | None = None) -> tuple[np.ndarray, list[int]]:
-        """Complete samples ``[N, K, a_in]`` float32 (in collection order) and their frame ids."""
+        """Complete samples ``[N, K, a_in]`` float32 (in collection order) and their frame ids.
+
+        Rows are checksummed again as they are read; a frame with a row damaged since the store
+        was opened is left out (and the row counted in ``corrupt_records``)."""
         with self._lock:
             frames = list(self._complete if limit is None else self._complete[:limit])
-            x = np.stack([np.stack([self._frames[fr][k] for k in range(self.K)]) for fr in frames]) if frames \
-                else np.zeros((0, self.K, self.a_in), np.float16)
+            got: dict[int, dict[int, np.ndarray]] = {}
+            if self._conn is not None:
+                for i in range(0, len(frames), _CHUNK):
+                    part = frames[i:i + _CHUNK]
+                    q = f"SELECT frame, device, f, crc FROM offers WHERE frame IN ({','.join('?' * len(part))})"
+                    for frame, device, blob, crc in self._conn.execute(q, part):
+                        if self._good(frame, device, blob, crc):
+                            got.setdefault(frame, {})[device] = np.frombuffer(blob, "<f2")
+                        else:
+                            self.corrupt_records += 1
+            frames = [fr for fr in frames if len(got.get(fr, {})) == self.K]
+        if not frames:
+            return np.zeros((0, self.K, self.a_in), np.float32), []
+        x = np.stack([np.stack([got[fr][k] for k in range(self.K)]) for fr in frames])
         return x.astype(np.float32), frames
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return {"offers": self.records, "samples": len(self._complete), "duplicates": self.duplicates,
+                    "corrupt_records": self.corrupt_records, "write_errors": self.write_errors}
+
+    # -- the log of earlier versions ----------------------------------------------------------
+    def import_legacy_log(self, path: Path) -> dict[str, int]:
+        """Import an ``offers.log`` of earlier versions (``b"OF" | u32 len | u32 crc32 | msgpack``).
+
+        A damaged record is skipped and counted; the scan resynchronises on the next record whose
+        header and CRC check out. Returns ``{"imported", "duplicates", "corrupt"}``."""
+        head = struct.Struct("<2sII")
+        data = Path(path).read_bytes()
+        out = {"imported": 0, "duplicates": 0, "corrupt": 0}
+        off, in_gap = 0, False
+        while off + head.size <= len(data):
+            magic, n, crc = head.unpack_from(data, off)
+            body = data[off + head.size: off + head.size + n]
+            rec = None
+            if magic == b"OF" and len(body) == n and zlib.crc32(body) == crc:
+                try:
+                    m = msgpack.unpackb(body, raw=False)
+                    f = np.frombuffer(m["f"], dtype=np.dtype(m["dtype"]).newbyteorder("<"))
+                    if f.shape == (self.a_in,):
+                        rec = (int(m["frame"]), int(m["device"]), f)
+                except Exception:  # noqa: BLE001 - a damaged record: skip it
+                    rec = None
+            if rec is None:
+                if not in_gap:
+                    out["corrupt"] += 1
+                    in_gap = True
+                nxt = data.find(b"OF", off + 1)
+                if nxt < 0:
+                    break
+                off = nxt
+                continue
+            in_gap = False
+            try:
+                new = 0 <= rec[1] < self.K and self.add(*rec)
+            except ValueError:
+                new = False
+            out["imported" if new else "duplicates"] += 1
+            off += head.size + n
+        if off < len(data) and not in_gap:  # a torn tail shorter than a record header
+            out["corrupt"] += 1
+        self.corrupt_records += out["corrupt"]
+        log.info("offer store %s: imported %s from %s", self.path, out, path)
+        return out
 
     def close(self) -> None:
         with self._lock:
-            if self._fh is not None:
-                self._fh.close()
-                self._fh = None
+            if self._conn is not None:
+                self._conn.close()
+                self._conn = None

@@ -14,6 +14,9 @@ DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image>; default: the data the 
 CONNECT_HELP = "Router endpoint(s) to connect to, e.g. tcp/10.0.0.1:7447 (default tcp/127.0.0.1:7447)"
 ZENOH_CONFIG_HELP = "Extra Zenoh settings (a json5 config file, e.g. mutual TLS from deploy/gen-certs.sh); default: $EDGE_EMU_ZENOH_CONFIG"
 KEY_HELP = "Weight-signing key (hex:<hex> | text:<text> | bare); default: $EDGE_EMU_KEY"
+CLOCK_FPS_HELP = "The devices' frame clock: frames per second (with --t0); default: the clock a majority of the devices announce"
+CLOCK_T0_HELP = "The devices' frame clock: unix time of frame 0 (with --fps)"
+FRAME_WINDOW_HELP = "Refuse frame ids more than this many seconds from the frame clock (implausible_frame)"
 
 
 def _setup(role: str, pid: str, verbose: bool, zenoh_config: Optional[Path] = None) -> None:
@@ -114,6 +117,9 @@ def server(
     connect: List[str] = typer.Option([], "--connect", help=CONNECT_HELP),
     system: str = typer.Option("default", "--system", help="System id"),
     deadline_ms: float = typer.Option(500.0, "--deadline-ms", help="Wait this long for a frame's missing views"),
+    fps: Optional[float] = typer.Option(None, "--fps", help=CLOCK_FPS_HELP),
+    t0: Optional[float] = typer.Option(None, "--t0", help=CLOCK_T0_HELP),
+    frame_window: float = typer.Option(30.0, "--frame-window", help=FRAME_WINDOW_HELP),
     key: Optional[str] = typer.Option(None, "--key", help=KEY_HELP),
     insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write this process's counters to a JSON file"),
@@ -130,7 +136,7 @@ def server(
     try:
         run_server(ServerOptions(checkpoint=checkpoint, connect=list(connect), system=system, key=key,
                                  deadline_ms=deadline_ms, parent_pid=parent_pid, stats=stats,
-                                 insecure_dev_key=insecure_dev_key))
+                                 insecure_dev_key=insecure_dev_key, fps=fps, t0=t0, frame_window_s=frame_window))
     except _errors() as exc:
         raise ValueError(str(exc)) from None
 
@@ -150,6 +156,9 @@ def adapter(
     batch_size: int = typer.Option(16, "--batch-size"),
     seed: int = typer.Option(0, "--seed"),
     margin: float = typer.Option(0.5, "--margin", help="Commit the switch this many seconds (and at least 2 frames) ahead of the devices"),
+    fps: Optional[float] = typer.Option(None, "--fps", help=CLOCK_FPS_HELP),
+    t0: Optional[float] = typer.Option(None, "--t0", help=CLOCK_T0_HELP),
+    frame_window: float = typer.Option(30.0, "--frame-window", help=FRAME_WINDOW_HELP),
     key: Optional[str] = typer.Option(None, "--key", help=KEY_HELP),
     insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
     no_fsync: bool = typer.Option(False, "--no-fsync", hidden=True),
@@ -173,7 +182,7 @@ def adapter(
                                    snr_target=parse_snr(snr_target, k) if snr_target else None, epochs=epochs,
                                    finetune_epochs=finetune_epochs, batch_size=batch_size, seed=seed, margin_s=margin,
                                    parent_pid=parent_pid, stats=stats, insecure_dev_key=insecure_dev_key, data=data,
-                                   fsync=not no_fsync))
+                                   fsync=not no_fsync, fps=fps, t0=t0, frame_window_s=frame_window))
     except _errors() as exc:
         raise ValueError(str(exc)) from None
 

@@ -83,7 +83,7 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
     def status() -> dict[str, Any]:
         s = core.status()
         s["counters"].update(counters)
-        s.update(state=state["state"], fps=o.fps)
+        s.update(state=state["state"], fps=o.fps, t0=o.t0)  # the clock the server and adapter may adopt
         s["info"].update(domain=domain)
         return s
 

@@ -49,6 +49,8 @@ register_schema("status", {
     "counters": Opt(DictOf(int), {}),
     "rejected": Opt(DictOf(int), {}),
     "switched_at": Opt(float),  # unix time this party activated `version`
+    "active_sha": Opt(str),  # SHA-256 of the bundle of `version` (None for the initial version 0)
+    "t0": Opt(float),  # a device's frame clock: frame n is captured at t0 + n / fps
     "info": Opt(dict, {}),
 })
 # the commit's signature (HMAC over its canonical JSON), a field the base schema lets through
@@ -64,6 +66,21 @@ def status_key(ks: KeySpace, role: str, pid: str) -> str:
 
 def status_all(ks: KeySpace) -> str:
     return f"{ks.prefix}/status/*/*"
+
+
+def status_key_party(ks: KeySpace, key: object) -> tuple[str, str]:
+    """``(role, id)`` of a status key ``edge/<sys>/status/<role>/<id>``: who may publish on it
+    (the router's ACL), hence who sent it. ``WireError("bad_key")`` for any other key."""
+    from ..transport.keys import ROLES, check_chunk
+
+    parts = str(key).split("/")
+    if len(parts) != 5 or "/".join(parts[:3]) != f"{ks.prefix}/status" or parts[3] not in ROLES:
+        raise WireError("bad_key", f"not a status key: {str(key)!r:.120}")
+    try:
+        check_chunk(parts[4], "process id")
+    except ValueError as exc:
+        raise WireError("bad_key", str(exc)) from None
+    return parts[3], parts[4]
 
 
 def rollout_all(ks: KeySpace) -> str:

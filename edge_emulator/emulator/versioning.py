@@ -7,7 +7,9 @@ Rollout protocol (the adaptation service drives it, :mod:`edge_emulator.adapter.
 2. each party verifies its bundle (HMAC, SHA-256, names, shapes, finite values;
    :func:`~edge_emulator.transport.unpack_bundle`) and *stages* it without using it; a refused
    bundle is counted and logged and the party stays on its version. The party's status
-   message then says ``staged = v`` and the bundle's SHA-256: the acknowledgement;
+   message then says ``staged = v`` and the staged bundle's SHA-256 (``staged_sha``), and once
+   it switched, ``version = v`` and that bundle's SHA-256 (``active_sha``): the acknowledgements
+   the adapter checks against the bundles it signed;
 3. when every party that is up has staged ``v``, the adapter publishes a signed commit
    ``{version: v, switch_frame: F, sha256: {party: digest}}``, ``F`` far enough ahead that the
    commit is everywhere before frame ``F`` is captured;
@@ -165,8 +167,8 @@ class VersionManager:
 
     def status(self) -> dict[str, Any]:
         with self._lock:
-            return {"version": self.active, "staged": self.staged, "staged_sha": self.staged_sha(),
-                    "switched_at": self.switched_at}
+            return {"version": self.active, "active_sha": self.sha.get(self.active), "staged": self.staged,
+                    "staged_sha": self.staged_sha(), "switched_at": self.switched_at}
 
 
 def sha256_hex(b: bytes) -> str:

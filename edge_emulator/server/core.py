@@ -3,7 +3,17 @@
 * **Alignment.** Views are grouped by frame id. A frame is decoded as soon as every device
   that is up (liveliness) has delivered its view, or when its deadline (``deadline_s`` after
   its first view arrived) passes: then the missing views are zeroed and the frame is flagged
-  incomplete, never dropped. A view arriving after its frame was decoded is counted as late.
+  incomplete, never dropped. A view is *late* (counted in ``late_views``, not decoded) only if
+  its frame was decoded already, or lies below the smallest decoded frame the server still
+  remembers (the last 65,536) and below every frame it has forgotten: so one early decoded
+  frame (a forged frame id ahead of the stream, say) never makes the honest frames late.
+* **Plausible frames.** A frame id is accepted only within ``frame_window_s`` seconds of the
+  shared frame clock's present frame (:class:`~edge_emulator.emulator.clock.FrameWindow`); any
+  other is refused as ``implausible_frame``, so a forged far-future (or far-past) frame id can
+  neither open a slot nor make honest views late. The clock is given (``clock``) or adopted
+  from the devices' status messages once a strict majority agree (:meth:`ServerCore.on_device_status`);
+  until then views are refused as ``no_clock`` when ``require_clock`` (the server process) or
+  accepted unchecked (in-process use without a clock).
 * **Versions.** A frame's version comes from the committed rollout schedule (frames before the
   switch frame: the old version; from it on: the new one). A frame is decoded only with the
   decoder of its version; a view made by another encoder version is zeroed (the frame counts as
@@ -17,7 +27,8 @@
   estimate (None) there.
 * **Refusals** (counted by reason in ``rejects``): undecodable envelopes, ``unknown_device``,
   ``device_mismatch`` (key and envelope disagree), ``wrong_shape``, ``non_finite``,
-  ``unknown_version``, ``duplicate_view``, ``implausible_frame``.
+  ``unknown_version``, ``duplicate_view``, ``implausible_frame``, ``no_clock``; for device
+  status messages ``status_mismatch`` (payload and key disagree) and ``implausible_clock``.
 
 The decoder runs in numpy (Linear -> ReLU -> Linear, the same arithmetic as ``Decoder``) and
 frames are decoded in batches per version, so the server's CPU per frame stays small.
@@ -25,6 +36,7 @@ frames are decoded in batches per version, so the server's CPU per frame stays s
 
 from __future__ import annotations
 
+import heapq
 import logging
 import math
 import threading
@@ -36,6 +48,8 @@ from typing import Any
 import numpy as np
 
 from ..config import SystemConfig
+from ..emulator.clock import ClockVote, FrameWindow
+from ..emulator.common import FrameClock
 from ..emulator.versioning import VersionManager
 from ..transport import WireError, decode
 
@@ -98,12 +112,18 @@ class SnrEstimator:
 
 class ServerCore:
     def __init__(self, cfg: SystemConfig, decoder_state: dict, *, key: bytes, rejects, deadline_s: float = 0.5,
-                 snr_window: int = 128, max_open: int = 4096, max_ahead: int = 100_000) -> None:
+                 snr_window: int = 128, max_open: int = 4096, clock: FrameClock | None = None,
+                 frame_window_s: float = 30.0, require_clock: bool = False) -> None:
         self.cfg = cfg
         self.K, self.a_out, self.C = cfg.num_devices, cfg.a_out, cfg.num_classes
         self.deadline_s = float(deadline_s)
         self.rejects = rejects
-        self.max_open, self.max_ahead = int(max_open), int(max_ahead)
+        self.max_open = int(max_open)
+        self.frame_window_s = float(frame_window_s)
+        self.require_clock = bool(require_clock)
+        self.window: FrameWindow | None = FrameWindow(clock, frame_window_s) if clock is not None else None
+        self.clock_given = clock is not None
+        self.clock_vote = ClockVote(self.K)
         state = {n: t.detach().clone() for n, t in decoder_state.items()}
         self.vm = VersionManager("server", key, {n: tuple(t.shape) for n, t in state.items()}, rejects,
                                  initial_state=state)
@@ -115,6 +135,8 @@ class ServerCore:
         self.alive: set[int] = set()
         self._done: OrderedDict[int, None] = OrderedDict()  # recently decoded frames (bounded)
         self._done_cap = 65536
+        self._done_heap: list[int] = []  # min-heap over _done (lazy deletion): the smallest done frame
+        self._forgotten: int | None = None  # the largest frame evicted from _done
         self.max_frame: int | None = None
         self.counters = {"views": 0, "decoded": 0, "incomplete": 0, "mismatched": 0, "late_views": 0}
         self.last_decoded: int | None = None
@@ -142,6 +164,28 @@ class ServerCore:
     def _complete(self, s: Slot) -> bool:
         return bool(np.all(s.have | ~self._expected())) and s.n > 0
 
+    # -- the frame clock ---------------------------------------------------------------------
+    def on_device_status(self, payload: Any, key_device: int) -> None:
+        """A device's status message (on ``status/device/<k>``): its clock's vote, unless the
+        server was given a clock."""
+        msg = decode(payload, "status")
+        if msg["role"] != "device" or msg["id"] != str(key_device):
+            raise WireError("status_mismatch", f"status of {msg['role']}/{msg['id']} on device {key_device}'s key")
+        if self.clock_given:
+            return
+        self.clock_vote.report(key_device, msg.get("fps"), msg.get("t0"))
+        c = self.clock_vote.clock()
+        with self._cond:
+            if c is not None and (self.window is None or self.window.clock != c):
+                log.info("frame clock from the devices: fps %g, t0 %.3f", c.fps, c.t0)
+                self.window = FrameWindow(c, self.frame_window_s)
+
+    def _smallest_done(self) -> int | None:
+        h = self._done_heap
+        while h and h[0] not in self._done:
+            heapq.heappop(h)
+        return h[0] if h else None
+
     # -- views -------------------------------------------------------------------------------
     def on_features(self, payload: Any, key_device: int | None = None, t_recv: float | None = None) -> None:
         """Validate one ``features`` envelope and file it; raises WireError on refusal."""
@@ -162,9 +206,13 @@ class ServerCore:
         if not self.vm.known(version):
             raise WireError("unknown_version", f"model version {version} is unknown here")
         with self._cond:
-            if self.max_frame is not None and frame > self.max_frame + self.max_ahead:
-                raise WireError("implausible_frame", f"frame {frame} is far beyond the stream ({self.max_frame})")
-            if frame in self._done or (self._done and frame < next(iter(self._done))):
+            if self.window is not None:
+                self.window.check(frame, t_recv)
+            elif self.require_clock:
+                raise WireError("no_clock", "no frame clock yet (no --fps/--t0, no majority of device statuses)")
+            lo = self._smallest_done()
+            if frame in self._done or (self._forgotten is not None and frame <= self._forgotten
+                                       and (lo is None or frame < lo)):
                 self.counters["late_views"] += 1
                 return
             s = self.open.get(frame)
@@ -231,8 +279,13 @@ class ServerCore:
             slots = [self.open.pop(f) for f in out_frames]
             for s in slots:
                 self._done[s.frame] = None
+                heapq.heappush(self._done_heap, s.frame)
             while len(self._done) > self._done_cap:
-                self._done.popitem(last=False)
+                f_old, _ = self._done.popitem(last=False)
+                self._forgotten = f_old if self._forgotten is None else max(self._forgotten, f_old)
+            if len(self._done_heap) > 2 * self._done_cap:  # drop the stale entries of evicted frames
+                self._done_heap = list(self._done)
+                heapq.heapify(self._done_heap)
             oldest_open = min(self.open) if self.open else None
         if oldest_open is not None or slots:
             self.vm.prune(oldest_open if oldest_open is not None else (max(s.frame for s in slots) + 1))
@@ -311,5 +364,8 @@ class ServerCore:
         s = self.vm.status()
         with self._cond:
             s.update(frame=self.last_decoded, counters=dict(self.counters, open=len(self.open)))
-            s["info"] = {"alive": sorted(self.alive), "snr_db": self.snr.all() if self.snr else None}
+            s["info"] = {"alive": sorted(self.alive), "snr_db": self.snr.all() if self.snr else None,
+                         "clock": None if self.window is None else
+                         {"fps": self.window.clock.fps, "t0": self.window.clock.t0, "window_s": self.window.window_s,
+                          "from": "config" if self.clock_given else "devices"}}
         return s

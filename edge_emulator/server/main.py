@@ -3,7 +3,10 @@
 Subscribes to ``device/*/features``, its bundles ``rollout/*/server`` and ``rollout/commit``;
 publishes ``server/predictions`` (one per frame) and ``server/snr`` (the link SNR estimates,
 once a second); declares ``alive/server/<id>`` and follows the devices' tokens (a device that is
-down is not waited for).
+down is not waited for). It reads the devices' status messages (``status/device/*``) for the
+frame clock when it is not given ``--fps`` / ``--t0``: views are refused (``no_clock``) until a
+strict majority of the devices announce the same clock, and after that only frames within
+``--frame-window`` seconds of the clock are accepted.
 """
 
 from __future__ import annotations
@@ -14,8 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..transport import KeySpace, ZenohConfig, device_index, encode, load_key, safe_callback
-from ..emulator.common import ProcessRuntime, limit_threads
+from ..transport import KeySpace, WireError, ZenohConfig, device_index, encode, load_key, safe_callback
+from ..emulator.common import FrameClock, ProcessRuntime, limit_threads, status_key_party
 from ..emulator.net import AliveTracker, block_publisher, fetch
 
 log = logging.getLogger(__name__)
@@ -30,6 +33,9 @@ class ServerOptions:
     key: str | None = None
     deadline_ms: float = 500.0
     snr_period: float = 1.0
+    fps: float | None = None  # the shared frame clock (with t0); None: adopted from the devices
+    t0: float | None = None
+    frame_window_s: float = 30.0
     parent_pid: int | None = None
     stats: Path | None = None
     insecure_dev_key: bool = False
@@ -45,8 +51,12 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
     key = load_key(o.key, allow_insecure_default=o.insecure_dev_key)
     limit_threads()
     system, meta = load_checkpoint(o.checkpoint, with_extractor=False)
+    if (o.fps is None) != (o.t0 is None):
+        raise ValueError("give both --fps and --t0 (the devices' frame clock), or neither")
+    clock = FrameClock(o.fps, o.t0) if o.fps is not None else None
     core = ServerCore(system.cfg, system.decoder.state_dict(), key=key, rejects=rt.rejects,
-                      deadline_s=o.deadline_ms / 1000.0)
+                      deadline_s=o.deadline_ms / 1000.0, clock=clock, frame_window_s=o.frame_window_s,
+                      require_clock=True)
     published = {"predictions": 0}
 
     def status() -> dict[str, Any]:
@@ -75,13 +85,21 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
         def on_commit(sample) -> None:
             core.vm.on_commit(sample.payload)
 
+        def on_device_status(sample) -> None:
+            role, pid = status_key_party(ks, sample.key_expr)
+            if role != "device" or not pid.isdigit():
+                raise WireError("bad_key", f"not a device status key: {sample.key_expr}")
+            core.on_device_status(sample.payload, int(pid))
+
         def on_alive(role: str, pid: str, up: bool) -> None:
             if role == "device" and pid.isdigit():
                 core.set_alive(int(pid), up)
 
         subs = [session.declare_subscriber(ks.features_all(), safe_callback(on_features, rt.rejects, name="features")),
                 session.declare_subscriber(ks.rollout_server_all(), safe_callback(on_bundle, rt.rejects, name="bundle")),
-                session.declare_subscriber(ks.rollout_commit(), safe_callback(on_commit, rt.rejects, name="commit"))]
+                session.declare_subscriber(ks.rollout_commit(), safe_callback(on_commit, rt.rejects, name="commit")),
+                session.declare_subscriber(f"{ks.prefix}/status/device/*",
+                                           safe_callback(on_device_status, rt.rejects, name="device status"))]
         alive = AliveTracker(session, ks, rt.rejects, on_change=on_alive)
         fetch(session, ks.rollout_server_all(), lambda p, k: safe_callback(lambda: core.vm.on_bundle(p), rt.rejects)())
         fetch(session, ks.rollout_commit(), lambda p, k: safe_callback(lambda: core.vm.on_commit(p), rt.rejects)())
