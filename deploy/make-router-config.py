@@ -67,7 +67,8 @@ def role_rules(role: str, p: str, k: int | None = None) -> list[dict]:
         token = [f"{p}/alive/device/{k}"]
     elif role == "server":
         pub = [f"{p}/server/predictions", f"{p}/server/snr", f"{p}/status/server/*"]
-        sub = [f"{p}/device/*/features", f"{p}/rollout/*/server", f"{p}/rollout/commit"]
+        # status/device/*: the devices' frame clock (when the server is not given --fps/--t0)
+        sub = [f"{p}/device/*/features", f"{p}/rollout/*/server", f"{p}/rollout/commit", f"{p}/status/device/*"]
         query = [f"{p}/rollout/*/server", f"{p}/rollout/commit"]
         token = [f"{p}/alive/server/*"]
     elif role == "adapter":
