@@ -482,3 +482,63 @@ def test_adapter_adopts_the_clock_of_a_majority_of_the_devices(tmp_path):
             == "implausible_frame"
     finally:
         core.close()
+
+
+# --------------------------------------------------------------------------- 7. the ack timeout
+def _staged_vms(core, new, v):
+    from edge_emulator.device.core import device_state
+    from edge_emulator.emulator.versioning import VersionManager
+
+    bundles = core.bundles(v)
+    vms = {}
+    for role, pid in [("server", "0")] + [("device", str(k)) for k in range(K)]:
+        party = "server" if role == "server" else f"device/{pid}"
+        state = new.decoder.state_dict() if role == "server" else device_state(new, int(pid))
+        vms[(role, pid)] = vm = VersionManager(party, KEY, {n: tuple(t.shape) for n, t in state.items()}, RejectCounter())
+        vm.on_bundle(bundles[party])
+    return vms
+
+
+def test_a_party_that_never_acknowledges_fails_the_rollout_cleanly_after_the_timeout(adapter):
+    core, new, clock = adapter
+    v = core.make_rollout(new, {"snr_target": [0.0] * K, "n_target": 3})
+    vms = _staged_vms(core, new, v)
+    parties = list(vms)
+    t0 = time.time()
+    for (role, pid), vm in vms.items():
+        if pid != "3" or role == "server":  # device 3 never acknowledges
+            core.on_status(status(role, pid, **vm.status()), role, pid)
+    kw = dict(margin_s=0.5, ack_timeout_s=60.0, phase_since=t0)
+    assert core.rollout_step(parties, now=t0 + 30, **kw) is None and core.state == "rolling_out"
+    assert core.rollout_step(parties, now=t0 + 61, **kw) == "failed"
+    assert core.state == "failed" and core.commit_payload(v) is None  # nothing was committed
+    r = core.st["rollouts"][v]
+    assert r["failed"]["unacknowledged"] == ["device/3"] and "60 s" in r["failed"]["reason"]
+    assert "device/3" in core.st["error"]
+    assert core.rollout_step(parties, now=t0 + 62, **kw) is None  # and it stays failed
+
+
+def test_a_party_that_never_confirms_the_switch_is_flagged_after_the_timeout(adapter):
+    from edge_emulator.emulator.common import commit_signature
+
+    core, new, clock = adapter
+    v = core.make_rollout(new, {"snr_target": [0.0] * K, "n_target": 3})
+    vms = _staged_vms(core, new, v)
+    parties = list(vms)
+    t0 = time.time()
+    for (role, pid), vm in vms.items():
+        core.on_status(status(role, pid, **vm.status()), role, pid)
+    kw = dict(margin_s=0.5, ack_timeout_s=60.0)
+    assert core.rollout_step(parties, now=t0, phase_since=t0, **kw) == "committed" and core.state == "committing"
+    sf = core.st["rollouts"][v]["switch_frame"]
+    sha = core.st["rollouts"][v]["sha256"]
+    commit = encode("commit", version=v, switch_frame=sf, sha256=sha, t=time.time(), sig=commit_signature(KEY, v, sf, sha))
+    for (role, pid), vm in vms.items():
+        if (role, pid) != ("device", "2"):  # device 2 never switches
+            vm.on_commit(commit)
+            vm.advance(sf)
+            core.on_status(status(role, pid, **vm.status()), role, pid)
+    assert core.rollout_step(parties, now=t0 + 10, phase_since=t0, **kw) is None
+    assert core.rollout_step(parties, now=t0 + 61, phase_since=t0, **kw) == "finished_unconfirmed"
+    assert core.state == "committed" and core.st["version"] == v
+    assert core.st["rollouts"][v]["unconfirmed"] == ["device/2"]

@@ -202,19 +202,13 @@ class AdapterCore:
         the latest switch time among them."""
         if not any(r == "server" for r, _ in parties):
             return False, None
-        want = self.st["rollouts"].get(v, {}).get("sha256", {})
         last = None
-        with self._lock:
-            for role, pid in parties:
-                s = self.statuses.get((role, pid))
-                party = self._party(role, pid)
-                if s is None or party is None or want.get(party) is None:
-                    return False, None
-                if s["version"] == v and s.get("active_sha") == want[party]:
-                    last = max(last or 0.0, s.get("switched_at") or 0.0)
-                    continue
-                if need_active or s.get("staged") != v or s.get("staged_sha") != want[party]:
-                    return False, None
+        for p in parties:
+            t = self._acked_one(v, p, need_active)
+            if t is None:
+                return False, None
+            if t:
+                last = max(last or 0.0, t)
         return True, last
 
     def switch_frame(self, margin_s: float, now: float | None = None) -> int | None:
@@ -314,12 +308,82 @@ class AdapterCore:
         return encode("commit", version=v, switch_frame=int(r["switch_frame"]), sha256=sha, t=time.time(),
                       sig=commit_signature(self.key, v, int(r["switch_frame"]), sha))
 
-    def finish(self, v: int, switched_at: float) -> None:
+    def finish(self, v: int, switched_at: float, unconfirmed: list[str] | None = None) -> None:
         r = self.st["rollouts"][v]
         r["switched_at"] = switched_at
         r["redeploy_seconds"] = max(0.0, switched_at - r["trained_at"])
+        if unconfirmed:
+            r["unconfirmed"] = list(unconfirmed)
         self.st["version"] = v
         self.set_state("committed")
+
+    def unacknowledged(self, v: int, parties: list[tuple[str, str]], need_active: bool) -> list[str]:
+        """The parties (``server``, ``device/<k>``) of ``parties`` that have not acknowledged
+        version ``v`` (staged, or active when ``need_active``); ``server`` when none is up."""
+        out = [] if any(r == "server" for r, _ in parties) else ["server"]
+        return out + [self._party(*p) or f"{p[0]}/{p[1]}" for p in parties
+                      if self._acked_one(v, p, need_active) is None]
+
+    def _acked_one(self, v: int, p: tuple[str, str], need_active: bool) -> float | None:
+        """None unless party ``p`` acknowledged ``v``; else its switch time (0.0 when staged only)."""
+        want = self.st["rollouts"].get(v, {}).get("sha256", {}).get(self._party(*p) or "")
+        with self._lock:
+            s = self.statuses.get(p)
+        if s is None or want is None:
+            return None
+        if s["version"] == v and s.get("active_sha") == want:
+            return s.get("switched_at") or 0.0
+        if not need_active and s.get("staged") == v and s.get("staged_sha") == want:
+            return 0.0
+        return None
+
+    def fail_rollout(self, v: int, reason: str, missing: list[str], now: float | None = None) -> None:
+        """Give version ``v`` up: nothing was committed, so every party stays on its version."""
+        r = self.st["rollouts"][v]
+        r["failed"] = {"at": time.time() if now is None else now, "reason": reason, "unacknowledged": list(missing)}
+        log.error("rollout of version %d failed: %s (unacknowledged: %s)", v, reason, ", ".join(missing) or "-")
+        self.set_state("failed", error=f"rollout v{v}: {reason}; unacknowledged: {', '.join(missing) or '-'}")
+
+    def rollout_step(self, parties: list[tuple[str, str]], *, margin_s: float, ack_timeout_s: float,
+                     phase_since: float, now: float | None = None) -> str | None:
+        """One step of the rollout (``parties``: the server and devices that are up).
+
+        ``rolling_out``: once every party acknowledged the staged bundle (and the adapter has a
+        frame clock), commit (returns ``"committed"``; the caller publishes the commit); when
+        ``ack_timeout_s`` passed since ``phase_since`` first, the rollout fails cleanly
+        (``"failed"``: nothing was committed, every party stays on its version; the missing
+        parties are recorded). ``committing``: once every party reports the new version
+        active, ``"finished"``; after the timeout it is finished anyway, the parties that never
+        confirmed recorded as ``unconfirmed`` (``"finished_unconfirmed"``: the signed commit is
+        out, so they switch when they get it). Otherwise None."""
+        now = time.time() if now is None else now
+        v = self.st["published"]
+        if self.state == "rolling_out":
+            ok, _ = self.acknowledged(v, parties, need_active=False)
+            frame = self.switch_frame(margin_s, now) if ok else None
+            if frame is not None:
+                self.st["rollouts"][v]["acked_at"] = now
+                self.commit(v, frame)
+                log.info("version %d committed at frame %d", v, frame)
+                return "committed"
+            if now - phase_since > ack_timeout_s:
+                missing = self.unacknowledged(v, parties, need_active=False)
+                reason = (f"not acknowledged within {ack_timeout_s:g} s" if missing or not ok
+                          else f"no frame clock within {ack_timeout_s:g} s")
+                self.fail_rollout(v, reason, missing, now)
+                return "failed"
+        elif self.state == "committing":
+            ok, switched_at = self.acknowledged(v, parties, need_active=True)
+            if ok:
+                self.finish(v, switched_at or now)
+                log.info("version %d live everywhere, %.2f s after training", v, self.st["rollouts"][v]["redeploy_seconds"])
+                return "finished"
+            if now - phase_since > ack_timeout_s:
+                missing = self.unacknowledged(v, parties, need_active=True)
+                log.warning("version %d: no switch confirmed within %g s by %s", v, ack_timeout_s, ", ".join(missing))
+                self.finish(v, now, unconfirmed=missing)
+                return "finished_unconfirmed"
+        return None
 
     def close(self) -> None:
         self.store.close()

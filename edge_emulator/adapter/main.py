@@ -7,12 +7,15 @@ publishes ``adapter/status``, the bundles ``rollout/<v>/device/<k>`` and ``rollo
 ``rollout/**`` with the latest bundles and commit (for parties that start after a rollout);
 declares ``alive/adapter/<id>``.
 
-Rollout: publish the bundles, wait until the server and every device that is up report the
-new version staged with the SHA-256 of the bundle signed for them (re-publishing every 2 s),
-then commit at a switch frame ``margin`` seconds ahead of the adapter's frame clock (``--fps`` /
-``--t0``, else the clock a strict majority of the devices announce), re-publish the commit until
-every party reports the switch (again with its bundle's SHA-256). Who a status message is from
-is read from its key, never from its payload (:meth:`.core.AdapterCore.on_status`).
+Rollout (:meth:`.core.AdapterCore.rollout_step`): publish the bundles, wait until the server
+and every device that is up report the new version staged with the SHA-256 of the bundle signed
+for them (re-publishing every 2 s), then commit at a switch frame ``margin`` seconds ahead of
+the adapter's frame clock (``--fps`` / ``--t0``, else the clock a strict majority of the devices
+announce), re-publish the commit until every party reports the switch (again with its bundle's
+SHA-256). A party that does not acknowledge within ``ack_timeout_s`` (``--ack-timeout``) fails
+the rollout cleanly (nothing committed; state ``failed``, the missing parties in the rollout's
+record); one that never confirms the switch is recorded as ``unconfirmed``. Who a status
+message is from is read from its key, never from its payload (:meth:`.core.AdapterCore.on_status`).
 """
 
 from __future__ import annotations
@@ -157,6 +160,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
         rt.declare_alive()
 
         last_pub = last_adapter_status = 0.0
+        phase, phase_since = None, time.time()  # the rollout phase and since when (the ack timeout)
 
         def adapter_status() -> None:
             pub_status.put(encode("adapter_status", state=core.state, version=core.st["version"], t=time.time(),
@@ -171,9 +175,6 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
             out = [("server", s) for s in sorted(alive.ids("server"))]
             out += [("device", str(k)) for k in sorted(alive.devices()) if 0 <= k < K]
             return out
-
-        def reported(v: int, need_active: bool) -> tuple[bool, float | None]:
-            return core.acknowledged(v, parties_up(), need_active)
 
         while not rt.stop.is_set():
             now = time.time()
@@ -202,27 +203,20 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
                     publish_bundles(v)
                     last_pub = time.time()
                     core.st["rollouts"][v]["published_at"] = last_pub
-            elif state == "rolling_out":
+            elif state in ("rolling_out", "committing"):
                 v = core.st["published"]
-                ok, _ = reported(v, need_active=False)
-                frame = core.switch_frame(o.margin_s)
-                if ok and frame is not None:
-                    core.st["rollouts"][v]["acked_at"] = now
-                    pub_commit.put(core.commit(v, frame))
-                    log.info("version %d committed at frame %d", v, frame)
-                    last_pub = time.time()
-                elif now - last_pub > 2.0:
-                    publish_bundles(v)
-                    last_pub = now
-            elif state == "committing":
-                v = core.st["published"]
-                ok, switched_at = reported(v, need_active=True)
-                if ok:
-                    core.finish(v, switched_at or now)
-                    log.info("version %d live everywhere, %.2f s after training", v,
-                             core.st["rollouts"][v]["redeploy_seconds"])
-                elif now - last_pub > 2.0:
+                if phase != (state, v):
+                    phase, phase_since = (state, v), now
+                ev = core.rollout_step(parties_up(), margin_s=o.margin_s, ack_timeout_s=o.ack_timeout_s,
+                                       phase_since=phase_since, now=now)
+                if ev == "committed":
                     pub_commit.put(core.commit_payload(v))
+                    last_pub = time.time()
+                elif ev is None and now - last_pub > 2.0:
+                    if state == "rolling_out":
+                        publish_bundles(v)
+                    else:
+                        pub_commit.put(core.commit_payload(v))
                     last_pub = now
             if now - last_adapter_status > 0.5:
                 last_adapter_status = now

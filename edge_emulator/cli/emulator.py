@@ -156,6 +156,7 @@ def adapter(
     batch_size: int = typer.Option(16, "--batch-size"),
     seed: int = typer.Option(0, "--seed"),
     margin: float = typer.Option(0.5, "--margin", help="Commit the switch this many seconds (and at least 2 frames) ahead of the devices"),
+    ack_timeout: float = typer.Option(60.0, "--ack-timeout", help="Fail a rollout that a party does not acknowledge within this many seconds"),
     fps: Optional[float] = typer.Option(None, "--fps", help=CLOCK_FPS_HELP),
     t0: Optional[float] = typer.Option(None, "--t0", help=CLOCK_T0_HELP),
     frame_window: float = typer.Option(30.0, "--frame-window", help=FRAME_WINDOW_HELP),
@@ -175,6 +176,8 @@ def adapter(
     _setup("adapter", "0", verbose, zenoh_config)
     if adapt_after < 1:
         raise ValueError(f"--adapt-after must be >= 1, got {adapt_after}")
+    if not ack_timeout > 0:
+        raise ValueError(f"--ack-timeout must be > 0, got {ack_timeout}")
     k = int(read_config(checkpoint)["system"]["num_devices"])
     try:
         run_adapter(AdapterOptions(checkpoint=checkpoint, connect=list(connect), state_dir=state_dir, system=system,
@@ -182,7 +185,8 @@ def adapter(
                                    snr_target=parse_snr(snr_target, k) if snr_target else None, epochs=epochs,
                                    finetune_epochs=finetune_epochs, batch_size=batch_size, seed=seed, margin_s=margin,
                                    parent_pid=parent_pid, stats=stats, insecure_dev_key=insecure_dev_key, data=data,
-                                   fsync=not no_fsync, fps=fps, t0=t0, frame_window_s=frame_window))
+                                   fsync=not no_fsync, fps=fps, t0=t0, frame_window_s=frame_window,
+                                   ack_timeout_s=ack_timeout))
     except _errors() as exc:
         raise ValueError(str(exc)) from None
 
@@ -202,7 +206,11 @@ def print_report(r: dict) -> None:
     rows.append({"metric": "link SNR set / estimated (dB)", "value": " ".join(f"{s:g}" for s in r["link_snr_db"]) + " / " + (
         " ".join("-" if s is None else f"{s:.2f}" for s in r["snr_estimate_db"]) if r.get("snr_estimate_db") else "-")})
     print_table(f"edge-emu up: {r['backbone']}, {r['source_domain']} -> {r['target_domain']}", rows)
-    console.print(f"report: {r.get('report_path')}")
+    from ..emulator.summary import summary_lines
+
+    console.print("\n[bold]What happened[/bold]")
+    for line in summary_lines(r):
+        console.print(line, highlight=False)
 
 
 @app.command()
