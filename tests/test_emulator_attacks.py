@@ -13,6 +13,7 @@ from __future__ import annotations
 import errno
 import os
 import shutil
+import sqlite3
 import subprocess
 import time
 from pathlib import Path
@@ -542,3 +543,129 @@ def test_a_party_that_never_confirms_the_switch_is_flagged_after_the_timeout(ada
     assert core.rollout_step(parties, now=t0 + 61, phase_since=t0, **kw) == "finished_unconfirmed"
     assert core.state == "committed" and core.st["version"] == v
     assert core.st["rollouts"][v]["unconfirmed"] == ["device/2"]
+
+
+# --------------------------------------------------------------------------- 8. bounds
+def test_store_bounds_incomplete_frames_and_samples(tmp_path):
+    """One silent device: incomplete frames never pile up (the lowest go, rows deleted); once
+    ``max_samples`` samples are complete, offers of new frames are refused."""
+    from edge_emulator.adapter.store import OfferStore, StoreFull
+
+    p = tmp_path / "offers.db"
+    s = OfferStore(p, 2, 8, max_incomplete=5, max_samples=3)
+    f = np.ones(8, np.float32)
+    for fr in range(20):  # device 1 is silent
+        assert s.add(fr, 0, f)
+    assert s.counters()["incomplete_frames"] == 5 and s.evicted_incomplete == 15 and s.records == 5
+    assert s.keys() == {(fr, 0) for fr in range(15, 20)}
+    assert s.evict_incomplete_before(17) == 2 and s.records == 3
+    for fr in (100, 101, 102):
+        assert s.add(fr, 0, f) and s.add(fr, 1, f)
+    with pytest.raises(StoreFull):
+        s.add(103, 0, f)
+    assert s.add(19, 1, f) and s.num_complete == 4  # an incomplete frame may still complete
+    s.close()
+    db = sqlite3.connect(p)
+    rows = db.execute("SELECT count(*) FROM offers").fetchone()[0]
+    db.close()
+    assert rows == s.records == 2 + 8
+    s2 = OfferStore(p, 2, 8, max_incomplete=5, max_samples=3)
+    assert s2.keys() == {(17, 0), (18, 0), (19, 0), (19, 1)} | {(fr, d) for fr in (100, 101, 102) for d in (0, 1)}
+    s2.close()
+
+
+def offer(frame: int, k: int, version: int = 0) -> bytes:
+    return encode("offer", frame=frame, device=k, version=version, f=np.ones(A_IN, np.float16), t=time.time())
+
+
+def test_adapter_bounds_offer_frames_incomplete_age_and_statuses(tmp_path):
+    from edge_emulator.adapter.core import MAX_STATUSES, AdapterCore
+    from edge_emulator.cache import FeatureSet
+    from edge_emulator.emulator.common import FrameClock
+
+    old = make_system(0)
+    src = FeatureSet(torch.randn(12, K, A_IN), torch.arange(12) % C, "src", old.cfg.classes)
+    clock = FrameClock(fps=10.0, t0=time.time() - 1000.0)
+    core = AdapterCore(old, src, tmp_path / "state", key=KEY, rejects=RejectCounter(), adapt_after=3, clock=clock,
+                       frame_window_s=600.0, incomplete_max_age_s=5.0, max_incomplete=50)
+    try:
+        now = clock.now_frame()
+        assert _reason(core.on_offer, offer(2 ** 40, 0), 0) == "implausible_frame"  # beyond the clock's window
+        assert core.on_offer(offer(now - 1000, 0), 0)  # 100 s old, in the window: kept for now
+        for fr in range(now - 60, now):  # one silent device: frames never complete
+            core.on_offer(offer(fr, 1), 1)
+        core._last_evict = 0.0
+        core.on_offer(offer(now, 1), 1)
+        c = core.store.counters()
+        assert c["incomplete_frames"] <= 50 and (now - 1000, 0) not in core.store.keys()
+        assert min(fr for fr, _ in core.store.keys()) >= now - 5 * 10  # none older than 5 s
+        for i in range(3 * MAX_STATUSES):
+            core.on_status(status("server", f"s{i}"), "server", f"s{i}")
+        for k in range(K):
+            core.on_status(status("device", str(k)), "device", str(k))
+        core.on_status(status("server", "s0"), "server", "s0")
+        assert len(core.statuses) == MAX_STATUSES + K
+        assert ("server", "s0") in core.statuses and ("server", "s1") not in core.statuses
+        assert all(("device", str(k)) in core.statuses for k in range(K))
+    finally:
+        core.close()
+
+
+class _FakeSession:
+    """Enough of a zenoh session for the subscribers of AliveTracker / Monitor."""
+
+    def liveliness(self):
+        return self
+
+    def declare_subscriber(self, *a, **kw):
+        return self
+
+    def undeclare(self):
+        pass
+
+
+class _Sample:
+    def __init__(self, key: str, payload: bytes = b"", kind=None):
+        import zenoh
+
+        self.key_expr, self.payload = key, payload
+        self.kind = zenoh.SampleKind.PUT if kind is None else kind
+
+
+def test_liveliness_tracker_and_monitor_are_bounded():
+    import zenoh
+
+    from edge_emulator.emulator.monitor import Monitor
+    from edge_emulator.emulator.net import AliveTracker
+    from edge_emulator.server.core import ServerCore
+    from edge_emulator.transport import KeySpace
+
+    ks = KeySpace("b")
+    rej = RejectCounter()
+    tr = AliveTracker(_FakeSession(), ks, rej, max_ids=4)
+    on = safe_callback(tr._on, rej)
+    for i in range(10):
+        on(_Sample(ks.alive("server", f"s{i}")))
+    assert len(tr.ids("server")) == 4 and rej["too_many_ids"] == 6
+    on(_Sample(ks.alive("server", "s0"), kind=zenoh.SampleKind.DELETE))
+    on(_Sample(ks.alive("server", "s9")))
+    assert tr.ids("server") == {"s1", "s2", "s3", "s9"}
+
+    mon = Monitor(_FakeSession(), ks, K, window=5, max_frames=10, max_statuses=3)
+    for fr in range(25):
+        mon._on_pred(_Sample(ks.predictions(), encode(
+            "prediction", frame=fr, version=0, pred=1, probs=np.ones(C, np.float32) / C, complete=True, missing=[],
+            latency_ms=1.0, t_decision=time.time(), label=1)))
+    assert mon.n_predictions() == 10 and mon.evicted == 15 and mon.predicted() == set(range(15, 25))
+    assert mon.snapshot()["frames"] == 10
+    for i in range(6):
+        mon._on_status(_Sample(f"{ks.prefix}/status/server/s{i}", status("server", f"s{i}")))
+    assert len(mon.statuses) == 3
+    with pytest.raises(WireError) as e:  # the monitor, too, takes the sender from the key
+        mon._on_status(_Sample(f"{ks.prefix}/status/device/1", status("server", "0")))
+    assert e.value.reason == "status_mismatch"
+
+    system = make_system()
+    srv = ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=RejectCounter())
+    srv.set_alive(10 ** 9, True)  # an invented device id is not tracked
+    assert srv.alive == set()

@@ -3,6 +3,11 @@
 * collects the devices' offers into a durable :class:`~.store.OfferStore` (validated, deduped by
   ``(frame, device)``, committed to SQLite before they count; offers carry no label and none is
   stored; an offer the store cannot write is refused as ``store_write_failed``);
+* bounds what it keeps: offers only of frames within the frame clock's window (once it has a
+  clock), at most ``max_samples`` complete samples (default ``2 * adapt_after``; offers of new
+  frames beyond are refused as ``store_full``), at most ``max_incomplete`` incomplete frames and
+  none older than ``incomplete_max_age_s`` (dropped, counted), the status of the K devices and of
+  at most ``MAX_STATUSES`` other parties;
 * reads every process's status message as the rollout's acknowledgements
   (:meth:`AdapterCore.on_status`). The sender's role and id are those of the key it arrived on
   (``status/<role>/<id>``, which the router's ACL lets only that party publish on); a payload
@@ -43,9 +48,11 @@ from ..emulator.clock import ClockVote, FrameWindow
 from ..emulator.common import FrameClock, commit_signature, write_json_atomic
 from ..models import EdgeInferenceSystem
 from ..transport import WireError, decode, device_party, encode, pack_bundle
-from .store import LEGACY_FILE, OFFERS_FILE, OfferStore, StoreWriteError
+from .store import LEGACY_FILE, OFFERS_FILE, OfferStore, StoreFull, StoreWriteError
 
 log = logging.getLogger(__name__)
+
+MAX_STATUSES = 64  # non-device parties whose last status the adapter keeps (the oldest report goes first)
 
 
 def _party_file(party: str) -> str:
@@ -65,7 +72,9 @@ def _write_bytes_atomic(path: Path, data: bytes) -> None:
 class AdapterCore:
     def __init__(self, system: EdgeInferenceSystem, source: FeatureSet, state_dir: Path, *, key: bytes, rejects,
                  adapt_after: int = 200, snr_target: list[float] | None = None, adapt_kw: dict | None = None,
-                 fsync: bool = True, clock: FrameClock | None = None, frame_window_s: float = 30.0) -> None:
+                 fsync: bool = True, clock: FrameClock | None = None, frame_window_s: float = 30.0,
+                 max_samples: int | None = None, max_incomplete: int = 1024,
+                 incomplete_max_age_s: float = 120.0) -> None:
         self.system = system
         self.cfg = system.cfg
         self.K, self.a_in = self.cfg.num_devices, self.cfg.feature_dim
@@ -76,7 +85,11 @@ class AdapterCore:
         self.adapt_after = int(adapt_after)
         self.snr_target_cfg = snr_target
         self.adapt_kw = dict(adapt_kw or {})
-        self.store = OfferStore(self.state_dir / OFFERS_FILE, self.K, self.a_in, fsync=fsync)
+        self.store = OfferStore(self.state_dir / OFFERS_FILE, self.K, self.a_in, fsync=fsync,
+                                max_samples=2 * self.adapt_after if max_samples is None else max_samples,
+                                max_incomplete=max_incomplete)
+        self.incomplete_max_age_s = float(incomplete_max_age_s)
+        self._last_evict = 0.0
         legacy = self.state_dir / LEGACY_FILE
         if legacy.exists():  # the offer log of earlier versions: imported once, then kept aside
             self.store.import_legacy_log(legacy)
@@ -135,11 +148,20 @@ class AdapterCore:
             raise WireError("implausible_frame", f"negative frame id {frame}")
         if not 0 <= version <= self.st["published"]:
             raise WireError("unknown_version", f"model version {version} was never published")
+        win = self.clock()
+        if win is not None:
+            now = time.time()
+            win.check(frame, now, what="offer frame")
+            if now - self._last_evict > 1.0:  # incomplete frames too old to complete go
+                self._last_evict = now
+                self.store.evict_incomplete_before(win.now_frame(now) - int(self.incomplete_max_age_s * win.clock.fps))
         # msg.get("label") is never read: adaptation is label-free
         try:
             return self.store.add(frame, k, f)
         except StoreWriteError as exc:  # disk full / I/O error: nothing stored, nothing acknowledged
             raise WireError("store_write_failed", str(exc)) from None
+        except StoreFull as exc:
+            raise WireError("store_full", str(exc)) from None
 
     # -- status messages: the rollout's acknowledgements -------------------------------------
     def _party(self, role: str, pid: str) -> str | None:
@@ -193,7 +215,11 @@ class AdapterCore:
                 raise WireError("ack_sha_mismatch", f"{party} staged version {msg['staged']} with another bundle")
         msg["t_recv"] = now
         with self._lock:
-            self.statuses[(key_role, key_id)] = msg
+            self.statuses.pop((key_role, key_id), None)
+            self.statuses[(key_role, key_id)] = msg  # insertion order = report order
+            others = [p for p in self.statuses if p[0] != "device"]  # devices: at most K, never evicted
+            for p in others[:max(0, len(others) - MAX_STATUSES)]:
+                del self.statuses[p]
         return msg
 
     def acknowledged(self, v: int, parties: list[tuple[str, str]], need_active: bool) -> tuple[bool, float | None]:

@@ -24,6 +24,13 @@ One SQLite database (``sqlite3``, standard library) in WAL mode, one row per acc
 
 Samples are deduplicated by ``(frame, device)``. A target *sample* is a frame for which all K
 devices' features are in: ``[K, a_in]``, in the order the samples completed.
+
+* **Bounds.** At most ``max_incomplete`` frames wait for their missing devices: beyond that the
+  lowest incomplete frame is dropped (its rows deleted, counted in ``evicted_incomplete``), and
+  :meth:`OfferStore.evict_incomplete_before` drops the ones that got too old. Once
+  ``max_samples`` samples are complete, offers of new frames are refused (:class:`StoreFull`).
+  So the store never holds more than ``(max_samples + max_incomplete) * K`` rows of
+  ``2 * a_in`` bytes (plus SQLite's overhead).
 :meth:`OfferStore.import_legacy_log` reads the offer log of earlier versions (``offers.log``),
 skipping damaged records and resynchronising on the next valid one.
 """
@@ -67,17 +74,25 @@ class StoreWriteError(OSError):
     """An offer could not be written (disk full, I/O error); it was not stored."""
 
 
+class StoreFull(Exception):
+    """The store holds ``max_samples`` complete samples: offers of new frames are refused."""
+
+
 def row_crc(frame: int, device: int, blob: bytes) -> int:
     return zlib.crc32(struct.pack("<qq", int(frame), int(device)) + bytes(blob))
 
 
 class OfferStore:
     def __init__(self, path: Path, num_devices: int, feature_dim: int, fsync: bool = True,
-                 readonly: bool = False) -> None:
+                 readonly: bool = False, max_samples: int | None = None, max_incomplete: int = 1024) -> None:
         self.path = Path(path)
         self.K, self.a_in = int(num_devices), int(feature_dim)
         self.fsync = fsync
         self.readonly = readonly
+        self.max_samples = None if max_samples is None else int(max_samples)
+        self.max_incomplete = int(max_incomplete)
+        if self.max_incomplete < 1:
+            raise ValueError(f"max_incomplete must be >= 1, got {max_incomplete}")
         self._lock = threading.Lock()
         self._have: dict[int, int] = {}  # frame -> bit mask of the devices whose offer is stored
         self._complete: list[int] = []
@@ -85,6 +100,9 @@ class OfferStore:
         self.duplicates = 0
         self.corrupt_records = 0
         self.write_errors = 0
+        self.evicted_incomplete = 0
+        self.refused_full = 0
+        self._incomplete: set[int] = set()
         self.rebuilt_from: Path | None = None
         self._conn: sqlite3.Connection | None = None
         if readonly and not self.path.exists():
@@ -174,6 +192,8 @@ class OfferStore:
             self._conn.executemany("DELETE FROM offers WHERE seq = ?", [(s,) for s in bad])
         for _, frame, device in good:
             self._index(frame, device)
+        if len(self._incomplete) > self.max_incomplete:
+            self._drop(sorted(self._incomplete)[:len(self._incomplete) - self.max_incomplete])
         log.info("offer store %s: %d records, %d complete samples", self.path, self.records, len(self._complete))
 
     def _rebuild(self, seqs: list[int]) -> None:
@@ -218,7 +238,33 @@ class OfferStore:
         self.records += 1
         if mask == (1 << self.K) - 1:
             self._complete.append(frame)
+            self._incomplete.discard(frame)
+        else:
+            self._incomplete.add(frame)
         return True
+
+    def _drop(self, frames: list[int]) -> None:
+        """Forget incomplete frames (memory and rows). Caller holds the lock."""
+        if not frames:
+            return
+        if self._conn is not None and not self.readonly:
+            try:
+                for i in range(0, len(frames), _CHUNK):
+                    part = frames[i:i + _CHUNK]
+                    self._conn.execute(f"DELETE FROM offers WHERE frame IN ({','.join('?' * len(part))})", part)
+            except sqlite3.Error as exc:  # rows left behind are dropped again at the next open
+                log.warning("offer store %s: could not delete %d stale frames: %s", self.path, len(frames), exc)
+        for fr in frames:
+            self.records -= bin(self._have.pop(fr, 0)).count("1")
+            self._incomplete.discard(fr)
+        self.evicted_incomplete += len(frames)
+
+    def evict_incomplete_before(self, frame: int) -> int:
+        """Drop the incomplete frames below ``frame`` (too old to complete); how many."""
+        with self._lock:
+            old = sorted(f for f in self._incomplete if f < frame)
+            self._drop(old)
+        return len(old)
 
     # -- API ---------------------------------------------------------------------------------
     def has(self, frame: int, device: int) -> bool:
@@ -240,9 +286,13 @@ class OfferStore:
             raise RuntimeError("the offer store was opened read-only")
         blob = f16.astype("<f2").tobytes()
         with self._lock:
-            if self._have.get(frame, 0) >> device & 1:
+            have = self._have.get(frame, 0)
+            if have >> device & 1:
                 self.duplicates += 1
                 return False
+            if not have and self.max_samples is not None and len(self._complete) >= self.max_samples:
+                self.refused_full += 1
+                raise StoreFull(f"{len(self._complete)} samples collected (the cap): offer of new frame {frame} refused")
             row = (frame, device, blob, row_crc(frame, device, blob), time.time())
             try:
                 try:
@@ -261,7 +311,10 @@ class OfferStore:
                     log.warning("offer store %s: write failed (%s); %d failed writes so far", self.path, exc,
                                 self.write_errors)
                 raise StoreWriteError(f"offer ({frame}, {device}) not stored: {exc}") from None
-            return self._index(frame, device)
+            new = self._index(frame, device)
+            if len(self._incomplete) > self.max_incomplete:  # the lowest incomplete frames go
+                self._drop(sorted(self._incomplete)[:len(self._incomplete) - self.max_incomplete])
+            return new
 
     def _checkpoint(self) -> None:
         try:
@@ -304,7 +357,9 @@ class OfferStore:
     def counters(self) -> dict[str, int]:
         with self._lock:
             return {"offers": self.records, "samples": len(self._complete), "duplicates": self.duplicates,
-                    "corrupt_records": self.corrupt_records, "write_errors": self.write_errors}
+                    "corrupt_records": self.corrupt_records, "write_errors": self.write_errors,
+                    "incomplete_frames": len(self._incomplete), "evicted_incomplete": self.evicted_incomplete,
+                    "refused_full": self.refused_full}
 
     # -- the log of earlier versions ----------------------------------------------------------
     def import_legacy_log(self, path: Path) -> dict[str, int]:

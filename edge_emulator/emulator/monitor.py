@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from ..transport import KeySpace, RejectCounter, decode, safe_callback
-from .common import status_all
+from ..transport import KeySpace, RejectCounter, WireError, decode, safe_callback
+from .common import status_all, status_key_party
 from .net import AliveTracker
 
 
@@ -26,8 +26,14 @@ def _pct(values, q: float) -> float | None:
 
 
 class Monitor:
-    def __init__(self, session, ks: KeySpace, num_devices: int, window: int = 100) -> None:
+    """Bounded: the predictions of the last ``max_frames`` frames (the oldest received go first,
+    counted in ``evicted``) and the status of at most ``max_statuses`` parties."""
+
+    def __init__(self, session, ks: KeySpace, num_devices: int, window: int = 100, max_frames: int = 250_000,
+                 max_statuses: int = 256) -> None:
         self.ks, self.K, self.window = ks, int(num_devices), int(window)
+        self.max_frames, self.max_statuses = int(max_frames), int(max_statuses)
+        self.evicted = 0
         self.rejects = RejectCounter()
         self._lock = threading.Lock()
         # frame -> (version, pred, label, complete, latency_ms, transport_ms, mismatched, t_recv)
@@ -59,6 +65,9 @@ class Monitor:
                 return
             self.preds[m["frame"]] = rec
             self.recent.append(m["frame"])
+            while len(self.preds) > self.max_frames:  # dicts keep insertion order: the oldest goes
+                del self.preds[next(iter(self.preds))]
+                self.evicted += 1
             self.t_first = now if self.t_first is None else self.t_first
             self.t_last = now
 
@@ -74,8 +83,14 @@ class Monitor:
 
     def _on_status(self, sample) -> None:
         m = decode(sample.payload, "status")
+        who = status_key_party(self.ks, sample.key_expr)  # the sender is the key's, not the payload's
+        if (m["role"], m["id"]) != who:
+            raise WireError("status_mismatch", f"status of {m['role']}/{m['id']} on {who[0]}/{who[1]}'s key")
         with self._lock:
-            self.statuses[(m["role"], m["id"])] = m
+            self.statuses.pop(who, None)
+            self.statuses[who] = m
+            while len(self.statuses) > self.max_statuses:
+                del self.statuses[next(iter(self.statuses))]
 
     # -- views -------------------------------------------------------------------------------
     def status_of(self, role: str, pid: str) -> dict | None:
@@ -93,7 +108,7 @@ class Monitor:
     def snapshot(self) -> dict[str, Any]:
         now = time.time()
         with self._lock:
-            recent = list(self.recent)
+            recent = [f for f in self.recent if f in self.preds]
             recs = [self.preds[f] for f in recent]
             last_n = sorted(recent)[-self.window:]
             lab = [self.preds[f] for f in last_n if self.preds[f][2] is not None]

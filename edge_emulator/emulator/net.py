@@ -9,7 +9,7 @@ from typing import Any, Callable
 
 import zenoh
 
-from ..transport import KeySpace, parse_key, safe_callback
+from ..transport import KeySpace, WireError, parse_key, safe_callback
 
 log = logging.getLogger(__name__)
 
@@ -22,10 +22,15 @@ def block_publisher(session, key: str, priority=None):
 
 
 class AliveTracker:
-    """Who is up: ``{role: set(ids)}`` from the liveliness tokens under ``alive/**``."""
+    """Who is up: ``{role: set(ids)}`` from the liveliness tokens under ``alive/**``.
 
-    def __init__(self, session, ks: KeySpace, rejects, on_change: Callable[[str, str, bool], None] | None = None) -> None:
+    Bounded: at most ``max_ids`` ids per role; a token beyond that is refused
+    (``too_many_ids``, counted) until one of the known ids goes down."""
+
+    def __init__(self, session, ks: KeySpace, rejects, on_change: Callable[[str, str, bool], None] | None = None,
+                 max_ids: int = 256) -> None:
         self._lock = threading.Lock()
+        self.max_ids = int(max_ids)
         self.up: dict[str, set[str]] = {}
         self.on_change = on_change
         self._sub = session.liveliness().declare_subscriber(
@@ -36,6 +41,8 @@ class AliveTracker:
         up = sample.kind == zenoh.SampleKind.PUT
         with self._lock:
             ids = self.up.setdefault(p.role, set())
+            if up and p.id not in ids and len(ids) >= self.max_ids:
+                raise WireError("too_many_ids", f"more than {self.max_ids} {p.role} tokens; {p.id!r} ignored")
             (ids.add if up else ids.discard)(p.id)
         if self.on_change is not None:
             self.on_change(p.role, p.id, up)

@@ -143,6 +143,8 @@ class ServerCore:
 
     # -- liveliness --------------------------------------------------------------------------
     def set_alive(self, k: int, up: bool) -> None:
+        if not 0 <= k < self.K:  # an invented device id: nothing to wait for
+            return
         with self._cond:
             (self.alive.add if up else self.alive.discard)(k)
             # frames that were only waiting for a device that just went down are complete now
