@@ -2,32 +2,27 @@
 
 A *method* is a function registered under a name in :data:`METHODS`::
 
-    fn(system_cfg: SystemConfig, source: FeatureSet | ViewSet, target: FeatureSet | ViewSet,
-       cfg: AdaptConfig, *, extractor: nn.Module | None = None, context: dict | None = None)
-        -> (EdgeInferenceSystem, history: dict)
+    fn(system_cfg: SystemConfig, source: FeatureSet | ViewSet, target: UnlabeledSet,
+       members: list[Member], *, context: dict | None = None) -> [(EdgeInferenceSystem, history), ...]
 
-* ``system_cfg`` holds CR, channel, bits and ``snr_db`` = the **source** SNR; ``cfg.snr_target``
-  is the SNR the returned system must be deployed at (the harness calls ``set_snr`` on it
-  before evaluating if the method did not).
-* ``source`` is the labeled source train split; ``target`` is the target domain, of which only
-  ``.x`` (or the views) may be read in training. Target labels are for reporting only.
-* ``extractor``: the backbone, only on the ``--finetune-backbone`` (ViewSet) path.
-* ``context``: optional extras (``folder``, ``source_domain``, ``target_domain``,
-  ``max_per_class``, ``cache_dir``) for methods that need images rather than features (SC-DA).
-* ``history``: ``{"epochs": [row per epoch, ...], ...}``. A method that does not classify the
-  target through ``system`` itself (e.g. SC-DA translating images first) may put
-  ``"target_logits"`` (a ``[N_t, C]`` tensor for the whole target set) into it; the harness
-  then reports accuracy from those logits.
+* ``system_cfg`` holds CR, channel, bits and ``snr_db`` = the **source** SNR;
+* ``source`` is the whole labeled source domain; each :class:`Member` (one seed or grid
+  candidate) carries its configuration and the indices of its train split. The members share one
+  schedule and train stacked in one pass (``engine.py``);
+* ``target`` is unlabeled: there is no ``.y`` to read;
+* ``context``: optional extras (``folder``, ``source_domain``, ``target_domain``, ``extractor``,
+  ``max_per_class``, ``cache_dir``, ``on_epoch``) for methods that need images (SC-DA);
+* ``history``: ``{"epochs": [row per epoch, ...], ...}``; a method that classifies the target
+  itself (SC-DA, translating images first) puts ``"target_logits"`` ``[N_t, C]`` into it.
 
-Register a new method with ``@register("name")``. ``sc-da`` lives in
-``edge_emulator/adapt/scda.py`` and is imported here when present.
+Methods are never called directly: :func:`run_job` (``job.py``) is the one way to run them.
 """
 
 from __future__ import annotations
 
 from typing import Callable
 
-from .config import AdaptConfig
+from .config import PRESETS, AdaptConfig
 
 METHODS: dict[str, Callable] = {}
 
@@ -45,13 +40,8 @@ def available_methods() -> list[str]:
 
 
 from . import methods as _methods  # noqa: E402,F401  (registers test-d, dann, dasein-s1, dasein)
+from . import scda as _scda  # noqa: E402,F401  (registers sc-da)
+from .job import AdaptJob, AdaptResult, report, run_job  # noqa: E402
 
-try:  # the GAN baseline, written separately
-    from . import scda as _scda  # noqa: F401
-except ModuleNotFoundError as _exc:
-    if _exc.name != f"{__name__}.scda":
-        raise
-
-from .run import run_adapt, run_adapt_job  # noqa: E402
-
-__all__ = ["AdaptConfig", "METHODS", "register", "available_methods", "run_adapt", "run_adapt_job"]
+__all__ = ["AdaptConfig", "AdaptJob", "AdaptResult", "METHODS", "PRESETS", "register", "available_methods",
+           "run_job", "report"]

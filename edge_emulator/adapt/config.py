@@ -8,6 +8,21 @@ from typing import Optional
 from ..config import ConfigError, TrainConfig
 
 KD_DIRECTIONS = ("hinton", "paper")
+STEPS_PER_EPOCH = ("source", "max")
+
+#: Named settings of step 1 (and the KD distance). A flag given with a preset overrides it.
+#: * ``paper``: the paper literally (Table II: lambda 0.1, batch 16, E 100, one pass over the
+#:   source an epoch; its own KD distance as printed, -sum p_st log p_tc; 10 % of the source
+#:   held out to report source accuracy).
+#: * ``dsan``: the defaults of the DSAN reference implementation (Zhu et al., TNNLS 2020;
+#:   easezyc/deep-transfer-learning ``DSAN/main.py``: LMMD weight 0.5, batch 32 source + 32 target)
+#:   with 30 epochs of max(n_s, n_t) // 32 steps and every source image used for training.
+PRESETS: dict[str, dict] = {
+    "paper": {"lambda_uda": 0.1, "batch_size": 16, "epochs": 100, "steps_per_epoch": "source",
+              "val_fraction": 0.1, "kd_direction": "paper"},
+    "dsan": {"lambda_uda": 0.5, "batch_size": 32, "epochs": 30, "steps_per_epoch": "max", "val_fraction": 0.0,
+             "kd_direction": "hinton"},
+}
 
 
 @dataclass
@@ -26,7 +41,9 @@ class AdaptConfig(TrainConfig):
       gradient norm of the step-1 model is ~0.1-0.8 at 5 dB but ~40 at -15 dB and ~80 at -20 dB,
       and step 2 at the paper's learning rate diverged at -20 dB (source CE 1e4). Clipping at
       1.0 (the scale of the stable 5 dB regime) keeps the paper's learning rate otherwise.
-    * ``val_fraction`` is 0 here: the harness splits the source before calling a method.
+    * ``steps_per_epoch``: ``source`` (n_s // B, the paper) or ``max`` (max(n_s, n_t) // B, DSAN);
+    * ``eval_draws``: reported accuracy = mean over this many channel-noise draws of the test set;
+    * ``val_fraction``: the share of the labeled source held out (source accuracy, validators).
     """
 
     lambda_uda: float = 0.1
@@ -39,7 +56,19 @@ class AdaptConfig(TrainConfig):
     dann_weight: float = 1.0
     eval_every: int = 1
     grad_clip_s2: Optional[float] = 1.0
+    steps_per_epoch: str = "source"
+    eval_draws: int = 3
     extra: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_preset(cls, name: str, **overrides) -> "AdaptConfig":
+        """The preset's settings, then ``overrides`` (those not None) on top."""
+        if name not in PRESETS:
+            raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+        values = {**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}}
+        cfg = cls(**values)
+        cfg.validate()
+        return cfg
 
     def validate(self) -> None:
         super().validate()
@@ -49,6 +78,10 @@ class AdaptConfig(TrainConfig):
             raise ConfigError(f"epsilon must be in [0, 1), got {self.epsilon}")
         if self.grad_clip_s2 is not None and self.grad_clip_s2 <= 0:
             raise ConfigError(f"grad_clip_s2 must be > 0 or None, got {self.grad_clip_s2}")
+        if self.steps_per_epoch not in STEPS_PER_EPOCH:
+            raise ConfigError(f"steps per epoch must be source or max, got {self.steps_per_epoch!r}")
+        if self.eval_draws < 1:
+            raise ConfigError(f"eval draws must be >= 1, got {self.eval_draws}")
         if self.finetune_epochs is not None and self.finetune_epochs < 1:
             raise ConfigError(f"finetune epochs must be >= 1, got {self.finetune_epochs}")
         for name in ("lambda_uda", "lambda1", "lambda2", "dann_weight"):

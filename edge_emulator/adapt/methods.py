@@ -1,170 +1,210 @@
 """The methods: ``test-d``, ``dann``, ``dasein-s1`` (Algorithm 1) and ``dasein`` (Algorithms 1 + 2).
 
-All of them train from scratch at the source SNR ``system_cfg.snr_db`` (the same seed gives the
-same initial weights to every method); ``dasein`` then distils into a student at
-``cfg.snr_target``. The others are deployed as they are at the target SNR by the harness.
+A method trains a list of :class:`Member` s (one per seed or grid candidate) that share one
+schedule, stacked in one pass of :func:`engine.train_stacked`, and returns one
+``(system, history)`` per member. Every member starts from a fresh initialisation seeded by its
+seed (the same seed gives the same initial weights to every method) and trains at the source SNR
+``system_cfg.snr_db``; ``dasein`` then distils into a student at the member's ``snr_target``.
+The others are deployed as they are at the target SNR by the job (``job.py``).
 """
 
 from __future__ import annotations
 
 import copy
-from typing import Callable
+from dataclasses import dataclass
+from typing import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
-from torch import nn
+from torch import Tensor, nn
 
 from ..config import SystemConfig
-from ..losses import (DomainAdversarialLoss, DomainDiscriminator, LMMDLoss, MaskedDistillationLoss,
-                      WarmStartGradientReverseLayer)
+from ..losses import DomainAdversarialLoss, LMMDLoss, MaskedDistillationLoss, WarmStartGradientReverseLayer
 from ..models import EdgeInferenceSystem
-from ..training.loop import forward
 from ..training.schedules import warmup_delta
-from ..training.source import train_source
 from . import register
 from .config import AdaptConfig
 from .data import unlabeled
-from .loop import joint_loop
+from .engine import Schedule, Step, train_stacked
+from .stacked import StackedHeads, StackedMLP
+
+
+@dataclass
+class Member:
+    """One model to train: its configuration (seed, lambdas, ...) and its labeled source split."""
+
+    cfg: AdaptConfig
+    pool: Tensor  # indices of its source train split into the labeled source set
+
+
+def schedule_of(cfg: AdaptConfig, epochs: int | None = None) -> Schedule:
+    return Schedule(epochs=int(epochs or cfg.epochs), batch_size=cfg.batch_size, steps_per_epoch=cfg.steps_per_epoch,
+                    lr=cfg.lr_head, lr_backbone=cfg.lr_backbone, momentum=cfg.momentum,
+                    weight_decay=cfg.weight_decay)
+
+
+def _check_shared(members: Sequence[Member], epochs: int | None = None) -> AdaptConfig:
+    if not members:
+        raise ValueError("a method needs at least one member to train")
+    first = members[0].cfg
+    for mb in members[1:]:
+        if schedule_of(mb.cfg, epochs) != schedule_of(first, epochs) or mb.cfg.device != first.device:
+            raise ValueError("members trained together must share one schedule (epochs, batch, steps, lr)")
+    return first
 
 
 def new_system(system_cfg: SystemConfig, cfg: AdaptConfig, extractor: nn.Module | None = None,
-               source=None) -> EdgeInferenceSystem:
+               source=None, pool: Tensor | None = None) -> EdgeInferenceSystem:
     """A freshly initialised system (seeded: every method starts from the same weights).
 
     The optional feature standardisation (models/normalizer.py, on for random-init backbones)
-    is fitted on the labeled source features only.
+    is fitted on the member's labeled source features only.
     """
     cfg_copy = SystemConfig.from_dict(copy.deepcopy(system_cfg.to_dict()))
     torch.manual_seed(cfg.seed)
     system = EdgeInferenceSystem(cfg_copy, extractor if cfg.finetune_backbone else None)
-    if source is not None and getattr(source, "kind", "features") == "features" and hasattr(system, "normalizer"):
-        system.normalizer.fit(source.x)
+    if source is not None and getattr(source, "kind", "features") == "features":
+        system.normalizer.fit(source.x if pool is None else source.x[pool])
     return system
 
 
-def _evaluator(context: dict | None) -> Callable | None:
-    return (context or {}).get("evaluate_target")
+def _progress(context: dict | None) -> Callable | None:
+    return (context or {}).get("on_epoch")
 
 
-def _iters_per_epoch(n: int, bs: int) -> int:
-    return max(1, n // bs) if n >= bs else 1
+def _run(systems: list[EdgeInferenceSystem], source, target, members: Sequence[Member], loss_fn, *, epochs: int,
+         snr_db, stage: str, context, extra: nn.Module | None = None, grad_clip=None, seed_offset: int = 0):
+    cfg = members[0].cfg
+    heads = StackedHeads(systems)
+    extractor = systems[0].extractor if cfg.finetune_backbone else None
+    hists = train_stacked(heads, source, unlabeled(target), pools=[mb.pool for mb in members],
+                          seeds=[mb.cfg.seed + seed_offset for mb in members], snr_db=snr_db,
+                          schedule=schedule_of(cfg, epochs), loss_fn=loss_fn, extra=extra, grad_clip=grad_clip,
+                          stage=stage, device=cfg.device, extractor=extractor, on_epoch=_progress(context))
+    heads.cpu().write_back(systems)
+    for s in systems:
+        s.cpu().eval()
+    return hists
+
+
+def _lambdas(members: Sequence[Member], name: str) -> Tensor:
+    return torch.tensor([float(getattr(mb.cfg, name)) for mb in members])
+
+
+def train_uda(system_cfg: SystemConfig, source, target, members: Sequence[Member], *, context=None,
+              stage: str = "s1", force_lambda: float | None = None):
+    """Algorithm 1: L_1 = CE + delta(e) lambda LMMD(z_hat_s, z_hat_t, y_s, softmax(logits_t)).
+
+    Each member has its own lambda (``cfg.lambda_uda``); lambda = 0 is source-only training
+    (Test-d), so Test-d and DASEIN-S1 candidates of one schedule train together.
+    """
+    cfg = _check_shared(members)
+    extractor = (context or {}).get("extractor")
+    systems = [new_system(system_cfg, mb.cfg, extractor, source, mb.pool) for mb in members]
+    lam = _lambdas(members, "lambda_uda") if force_lambda is None else torch.full((len(members),), force_lambda)
+    lam = lam.to(cfg.device)
+    lmmd = LMMDLoss(system_cfg.num_classes)
+    epochs = cfg.epochs
+    align = bool((lam > 0).any())
+
+    def loss_fn(st: Step):
+        ce = F.cross_entropy(st.logits_s.flatten(0, 1), st.y_s.flatten(), reduction="none").view(st.y_s.shape).mean(1)
+        if not align:
+            return ce, {"ce": ce.detach()}
+        u = lmmd(st.z_s.flatten(2), st.z_t.flatten(2), st.y_s, torch.softmax(st.logits_t, -1))
+        loss = ce + warmup_delta(st.epoch, epochs) * lam * u
+        return loss, {"ce": ce.detach(), "lmmd": u.detach(), "lmmd_estimate": lmmd.last_estimate}
+
+    hists = _run(systems, source, target, members, loss_fn, epochs=epochs, snr_db=system_cfg.snr_db, stage=stage,
+                 context=context)
+    return [(s, {"epochs": h}) for s, h in zip(systems, hists)]
 
 
 @register("test-d")
-def test_d(system_cfg: SystemConfig, source, target, cfg: AdaptConfig, *, extractor=None, context=None):
+def test_d(system_cfg, source, target, members, *, context=None):
     """Test-d: supervised source training (eq. 8), deployed as it is."""
-    system = new_system(system_cfg, cfg, extractor, source)
-    ev = _evaluator(context)
-    cb = (context or {}).get("on_epoch")
+    return train_uda(system_cfg, source, target, members, context=context, stage="source", force_lambda=0.0)
 
-    def on_epoch(e: int, row: dict) -> None:
-        row["stage"] = "source"
-        if ev is not None and cfg.eval_every and (e % cfg.eval_every == 0 or e == cfg.epochs):
-            row.update(ev(system))
-            system.train()
-        if cb:
-            cb(e, row)
 
-    hist = train_source(system, source, cfg, None, on_epoch=on_epoch)
-    return system, {"epochs": hist}
+@register("dasein-s1")
+def dasein_s1(system_cfg, source, target, members, *, context=None):
+    """DASEIN step 1 (Algorithm 1), deployed as it is at the target SNR."""
+    return train_uda(system_cfg, source, target, members, context=context)
 
 
 @register("dann")
-def dann(system_cfg: SystemConfig, source, target, cfg: AdaptConfig, *, extractor=None, context=None):
+def dann(system_cfg, source, target, members, *, context=None):
     """DANN: CE + adversarial loss on the received features z_hat (flattened [B, K*a_out]).
 
-    The domain classifier sits behind a gradient reversal layer whose coefficient warms up as
-    2 / (1 + exp(-10 p)) - 1 over the whole training (p = iteration / total iterations).
+    Each member has its own domain discriminator (``Linear-ReLU-Dropout`` x2 ``-Linear``, 256
+    wide) behind a gradient reversal layer whose coefficient warms up as 2 / (1 + exp(-10 p)) - 1
+    over the whole training (p = iteration / total iterations).
     """
-    target = unlabeled(target)
-    system = new_system(system_cfg, cfg, extractor, source)
-    d = system_cfg.num_devices * system.cfg.a_out
-    total = cfg.epochs * _iters_per_epoch(len(source), cfg.batch_size)
-    adv = DomainAdversarialLoss(DomainDiscriminator(d, hidden=256),
-                                WarmStartGradientReverseLayer(alpha=10.0, lo=0.0, hi=1.0, max_iters=total, auto_step=True))
+    cfg = _check_shared(members)
+    systems = [new_system(system_cfg, mb.cfg, None, source, mb.pool) for mb in members]
+    d = system_cfg.num_devices * systems[0].cfg.a_out
+    total = cfg.epochs * schedule_of(cfg).steps(min(len(mb.pool) for mb in members), len(target))
+    torch.manual_seed(members[0].cfg.seed + 31337)
+    disc = StackedMLP(len(members), [d, 256, 256, 1], dropout=0.5)
+    adv = DomainAdversarialLoss(disc, WarmStartGradientReverseLayer(alpha=10.0, lo=0.0, hi=1.0, max_iters=total,
+                                                                     auto_step=True))
+    w = float(cfg.dann_weight)
 
-    def loss_fn(e, logits_s, logits_t, z_s, z_t, y_s, x_t):
-        ce = F.cross_entropy(logits_s, y_s)
-        a = adv(z_s.flatten(1), z_t.flatten(1))
-        return ce + cfg.dann_weight * a, {"ce": ce.detach(), "adv": a.detach()}
+    def loss_fn(st: Step):
+        ce = F.cross_entropy(st.logits_s.flatten(0, 1), st.y_s.flatten(), reduction="none").view(st.y_s.shape).mean(1)
+        a = adv(st.z_s.flatten(2), st.z_t.flatten(2))
+        return ce + w * a, {"ce": ce.detach(), "adv": a.detach()}
 
-    hist = joint_loop(system, source, target, cfg, cfg.epochs, loss_fn, extra_modules=[adv], stage="dann",
-                      on_epoch=(context or {}).get("on_epoch"), evaluate=_evaluator(context))
-    return system, {"epochs": hist}
-
-
-def step1(system_cfg: SystemConfig, source, target, cfg: AdaptConfig, *, extractor=None, context=None):
-    """Algorithm 1: L_1 = CE + delta(e) lambda LMMD(z_hat_s, z_hat_t, y_s, softmax(logits_t))."""
-    target = unlabeled(target)
-    system = new_system(system_cfg, cfg, extractor, source)
-    lmmd = LMMDLoss(system_cfg.num_classes)
-    lam = cfg.lambda_uda
-
-    def loss_fn(e, logits_s, logits_t, z_s, z_t, y_s, x_t):
-        ce = F.cross_entropy(logits_s, y_s)
-        delta = warmup_delta(e, cfg.epochs)
-        u = lmmd(z_s.flatten(1), z_t.flatten(1), y_s, torch.softmax(logits_t, dim=1))
-        return ce + delta * lam * u, {"ce": ce.detach(), "lmmd": u.detach()}
-
-    hist = joint_loop(system, source, target, cfg, cfg.epochs, loss_fn, stage="s1",
-                      on_epoch=(context or {}).get("on_epoch"), evaluate=_evaluator(context))
-    return system, {"epochs": hist}
+    hists = _run(systems, source, target, members, loss_fn, epochs=cfg.epochs, snr_db=system_cfg.snr_db,
+                 stage="dann", context=context, extra=adv)
+    return [(s, {"epochs": h}) for s, h in zip(systems, hists)]
 
 
-register("dasein-s1")(step1)
-
-
-def step2(teacher: EdgeInferenceSystem, source, target, cfg: AdaptConfig, snr_target, *, context=None):
-    """Algorithm 2: the student (initialised from the step-1 model, channel at the target SNR) learns
+def step2(teachers: Sequence[EdgeInferenceSystem], source, target, members: Sequence[Member],
+          snr_target: Sequence[float], *, context=None):
+    """Algorithm 2: the student (initialised from the step-1 model, links at the target SNR) learns
     L_2 = CE_src(student) + lambda_1 LMMD + lambda_2 masked-KD(student, teacher) on the target batch.
 
     The teacher is the step-1 model, frozen, its links at the source SNR; it labels the same
-    target batch the student sees (softly, through the confidence mask epsilon). The gradient
-    norm is clipped to ``cfg.grad_clip_s2`` (see AdaptConfig: step 2 diverges at very low SNR
-    otherwise).
+    target batch the student sees (softly, through the confidence mask epsilon). Each model's
+    gradient norm is clipped to ``cfg.grad_clip_s2`` (see AdaptConfig: step 2 diverges at very
+    low SNR otherwise).
     """
-    target = unlabeled(target)
-    teacher = teacher.to(cfg.device).eval()
+    e_f = members[0].cfg.e_f(teachers[0].cfg.channel)
+    cfg = _check_shared(members, e_f)
+    students = [copy.deepcopy(t) for t in teachers]
+    for s in students:
+        s.cfg.snr_db = [float(v) for v in snr_target]
+        s.set_snr(snr_target)
+    teacher = StackedHeads(teachers).to(cfg.device).eval()
     for p in teacher.parameters():
         p.requires_grad_(False)
-    student = copy.deepcopy(teacher)
-    for n, p in student.named_parameters():
-        if not n.startswith("extractor.") or cfg.finetune_backbone:
-            p.requires_grad_(True)
-    student.set_snr(snr_target)
-    student.cfg.snr_db = [float(s) for s in snr_target]
-    lmmd = LMMDLoss(student.cfg.num_classes)
+    t_noise = noise_of(teachers[0].cfg.snr_db, cfg.device)
+    t_gens = [torch.Generator().manual_seed(mb.cfg.seed + 2718281) for mb in members]
+    lmmd = LMMDLoss(students[0].cfg.num_classes)
     kd = MaskedDistillationLoss(cfg.epsilon, cfg.kd_direction)
-    e_f = cfg.e_f(student.cfg.channel)
+    lam1, lam2 = _lambdas(members, "lambda1").to(cfg.device), _lambdas(members, "lambda2").to(cfg.device)
 
-    def loss_fn(e, logits_s, logits_t, z_s, z_t, y_s, x_t):
-        ce = F.cross_entropy(logits_s, y_s)
-        u = lmmd(z_s.flatten(1), z_t.flatten(1), y_s, torch.softmax(logits_t, dim=1))
+    def loss_fn(st: Step):
+        ce = F.cross_entropy(st.logits_s.flatten(0, 1), st.y_s.flatten(), reduction="none").view(st.y_s.shape).mean(1)
+        u = lmmd(st.z_s.flatten(2), st.z_t.flatten(2), st.y_s, torch.softmax(st.logits_t, -1))
         with torch.no_grad():
-            t_logits = forward(teacher, x_t)
-        k = kd(logits_t, t_logits)
-        return (ce + cfg.lambda1 * u + cfg.lambda2 * k,
-                {"ce": ce.detach(), "lmmd": u.detach(), "kd": k.detach(), "kd_kept": torch.tensor(kd.kept_fraction)})
+            t_logits, _ = teacher(st.x_t, t_noise, t_gens)
+        k = kd(st.logits_t, t_logits)
+        return (ce + lam1 * u + lam2 * k,
+                {"ce": ce.detach(), "lmmd": u.detach(), "lmmd_estimate": lmmd.last_estimate, "kd": k.detach(),
+                 "kd_kept": kd.kept_fraction.detach()})
 
-    hist = joint_loop(student, source, target, cfg, e_f, loss_fn, seed_offset=1000003, stage="s2",
-                      on_epoch=(context or {}).get("on_epoch"), evaluate=_evaluator(context),
-                      grad_clip=cfg.grad_clip_s2)
-    return student, hist
+    hists = _run(students, source, target, members, loss_fn, epochs=e_f, snr_db=snr_target, stage="s2",
+                 context=context, grad_clip=cfg.grad_clip_s2, seed_offset=1000003)
+    return students, hists
 
 
-@register("dasein")
-def dasein(system_cfg: SystemConfig, source, target, cfg: AdaptConfig, *, extractor=None, context=None):
-    """DASEIN: step 1 (UDA at the source SNR), then step 2 (KD to the target SNR)."""
-    teacher, h1 = step1(system_cfg, source, target, cfg, extractor=extractor, context=context)
-    snr_t = cfg.snr_target if cfg.snr_target is not None else list(system_cfg.snr_db)
-    s1_acc = None
-    ev = _evaluator(context)
-    if ev is not None and cfg.eval_every:  # the step-1 model at the target SNR (reporting only)
-        probe = copy.deepcopy(teacher)
-        probe.set_snr(snr_t)
-        s1_acc = ev(probe)
-    student, h2 = step2(teacher, source, target, cfg, snr_t, context=context)
-    out = {"epochs": h1["epochs"] + h2}
-    if s1_acc is not None:
-        out["step1_at_target_snr"] = s1_acc
-    return student, out
+def noise_of(snr_db, device) -> Tensor:
+    from .stacked import noise_power
+
+    return noise_power(snr_db).to(device)
+
+
+# ``dasein`` trains step 1 here; the job (job.py) then runs step 2 on the (selected) step-1 models.
+register("dasein")(dasein_s1)

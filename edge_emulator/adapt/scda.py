@@ -580,8 +580,7 @@ def classify(source_system, features: FeatureSet, snr_db: Sequence[float], seed:
     system = copy.deepcopy(source_system).cpu()
     system.extractor = None
     system.set_snr(list(snr_db))
-    torch.manual_seed(seed)  # the channel noise
-    logits, _ = predict(system, features, device="cpu")
+    logits, _ = predict(system, features, device="cpu", generator=torch.Generator().manual_seed(int(seed)))
     return logits
 
 
@@ -640,27 +639,25 @@ def run_scda(folder, source: str, target: str, source_system, extractor, *, seed
 
 # ----------------------------------------------------------------------------- registry entry
 @register(METHOD)
-def sc_da(system_cfg, source, target, cfg, *, extractor=None, context=None):
-    """The ``sc-da`` method for the adaptation harness (see ``edge_emulator.adapt``).
+def sc_da(system_cfg, source, target, members, *, context=None):
+    """The ``sc-da`` method for the adaptation job (see ``edge_emulator.adapt``).
 
-    1. The source system is trained as ``test-d`` trains it (same seed, same initial weights).
+    1. The source systems are trained as ``test-d`` trains them (same seeds, same initial weights).
     2. The GAN learns target -> source on the images of ``context["folder"]`` (domains
        ``context["source_domain"]`` / ``context["target_domain"]``; no labels).
-    3. The translated target scenes go through the frozen backbone and the source system at the
+    3. The translated target scenes go through the frozen backbone and each source system at the
        target SNR; their logits are returned as ``history["target_logits"]``.
 
     ``cfg.extra`` may hold ``gan_iters`` (default :data:`DEFAULT_GAN_ITERS`), ``gan`` (a dict of
     :class:`GanConfig` fields) and ``gan_seed``: one GAN seed for every ``--seeds`` run, so that
     N seeds train one GAN per task (from the cache) and vary only the source system and the
-    noise; the spread over seeds then leaves the GAN's own variance out. Default: ``cfg.seed``.
-    ``context`` may hold ``extractor`` (the ``pipeline.Extractor`` of
-    the cached features; otherwise one is built from the system config with seed
-    ``context.get("extractor_seed", cfg.seed)``), ``cache_dir``, ``max_per_class`` and ``out``
+    noise; the spread over seeds then leaves the GAN's own variance out. Default: each seed.
+    ``context`` may hold ``extractor`` (the ``pipeline.Extractor`` of the cached features;
+    otherwise one is built from the system config), ``cache_dir``, ``max_per_class`` and ``out``
     (where the sample grid and the generator go).
     """
-    from ..pipeline import Extractor, make_extractor
-    from ..training.source import train_source
-    from .methods import new_system
+    from ..pipeline import make_extractor
+    from .methods import test_d
 
     ctx = context or {}
     folder = ctx.get("folder")
@@ -671,40 +668,33 @@ def sc_da(system_cfg, source, target, cfg, *, extractor=None, context=None):
     if folder is None or not ctx.get("source_domain") or not ctx.get("target_domain"):
         raise ValueError("sc-da needs the dataset images: context['folder'] (or ['data']), ['source_domain'] "
                          "and ['target_domain']")
-    extra = getattr(cfg, "extra", None) or {}
-    g = _gan_from(extra.get("gan"), extra.get("gan_iters", DEFAULT_GAN_ITERS))
-
-    system = new_system(system_cfg, cfg, extractor)
-    hist = train_source(system, source, cfg, None, on_epoch=ctx.get("on_epoch"))
-    for row in hist:
-        row.setdefault("stage", "source")
-
-    if cfg.finetune_backbone and system.extractor is not None:
-        ex = Extractor(system.extractor, system_cfg.backbone, system_cfg.weights, "finetuned:in-memory", cfg.seed)
-        use_cache = False  # a fine-tuned backbone has no stable identity to key the cache with
-    elif ctx.get("extractor") is not None:
-        ex, use_cache = ctx["extractor"], True
-    elif extractor is not None:  # the harness passes the module that computed the cached features
-        ex, use_cache = Extractor(extractor, system_cfg.backbone, system_cfg.weights, module_identity(extractor)), True
-    else:
-        ex, use_cache = make_extractor(system_cfg.backbone, system_cfg.weights,
-                                       seed=ctx.get("extractor_seed", cfg.seed)), True
-    fs, info = scda_features(folder, ctx["source_domain"], ctx["target_domain"], ex,
-                             num_devices=system_cfg.num_devices, view_size=system_cfg.view_size,
-                             image_size=system_cfg.image_size, seed=extra.get("gan_seed", cfg.seed), gan=g,
-                             max_per_class=ctx.get("max_per_class"), device=cfg.device,
-                             cache_dir=ctx.get("cache_dir"), use_cache=use_cache, out_dir=ctx.get("out"))
-    # The harness scores history["target_logits"] against its own target set: same scenes, same order.
+    if getattr(source, "kind", "features") != "features":
+        raise ValueError("sc-da works on cached features (no --finetune-backbone)")
+    trained = test_d(system_cfg, source, target, members, context=ctx)
+    ex = ctx.get("extractor") or make_extractor(system_cfg.backbone, system_cfg.weights,
+                                                 seed=ctx.get("extractor_seed", members[0].cfg.seed))
     root = Path(folder.root).resolve()
 
     def rel(p) -> str:
         return os.path.relpath(p, root) if Path(p).is_absolute() else str(p)
 
-    t_paths = [rel(p) for p in (getattr(target, "paths", None) or [])] if target is not None else []
-    if (target is not None and len(target) != len(fs)) or (t_paths and t_paths != [rel(p) for p in fs.paths]):
-        raise ValueError(f"sc-da: the translated target ({len(fs)} scenes) does not line up with the target set "
-                         f"({len(target)} scenes); use the same max_per_class")
-    snr = _snr_list(cfg.snr_target, system_cfg)
-    logits = classify(system, fs, snr, cfg.seed)
-    system.eval()
-    return system, {"epochs": hist, "target_logits": logits, "scda": info}
+    out = []
+    for mb, (system, hist) in zip(members, trained):
+        cfg = mb.cfg
+        extra = getattr(cfg, "extra", None) or {}
+        g = _gan_from(extra.get("gan"), extra.get("gan_iters", DEFAULT_GAN_ITERS))
+        fs, info = scda_features(folder, ctx["source_domain"], ctx["target_domain"], ex,
+                                 num_devices=system_cfg.num_devices, view_size=system_cfg.view_size,
+                                 image_size=system_cfg.image_size, seed=extra.get("gan_seed", cfg.seed), gan=g,
+                                 max_per_class=ctx.get("max_per_class"), device=cfg.device,
+                                 cache_dir=ctx.get("cache_dir"), use_cache=True, out_dir=ctx.get("out"))
+        # The job scores history["target_logits"] against its own target set: same scenes, same order.
+        t_paths = [rel(p) for p in (getattr(target, "paths", None) or [])] if target is not None else []
+        if (target is not None and len(target) != len(fs)) or (t_paths and t_paths != [rel(p) for p in fs.paths]):
+            raise ValueError(f"sc-da: the translated target ({len(fs)} scenes) does not line up with the target set "
+                             f"({len(target)} scenes); use the same max_per_class")
+        snr = _snr_list(cfg.snr_target, system_cfg)
+        logits = classify(system, fs, snr, cfg.seed)
+        system.eval()
+        out.append((system, {**hist, "target_logits": logits, "scda": info}))
+    return out

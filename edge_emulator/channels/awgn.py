@@ -98,9 +98,10 @@ class AWGNChannel(_PerDeviceNoise):
     the physical link, not a regulariser. Pass ``generator`` for reproducible noise.
     """
 
-    def forward(self, z: Tensor) -> Tensor:
+    def forward(self, z: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """``generator`` (this call's noise; default the block's own, else the global RNG)."""
         self._check(z)
-        return z + self._std(z) * randn_like(z, self.generator)
+        return z + self._std(z) * randn_like(z, generator or self.generator)
 
 
 class ComplexAWGN(_PerDeviceNoise):
@@ -110,11 +111,12 @@ class ComplexAWGN(_PerDeviceNoise):
     per real dimension, so that ``SNR = Es/N0`` with ``Es = 1``.
     """
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, generator: torch.Generator | None = None) -> Tensor:
         if not x.is_complex():
             raise ValueError(f"ComplexAWGN expects complex symbols, got dtype {x.dtype}")
         self._check(x)
         re = x.real
         std = self._std(x) / math.sqrt(2.0)
-        noise = torch.complex(randn_like(re, self.generator), randn_like(re, self.generator))
+        g = generator or self.generator
+        noise = torch.complex(randn_like(re, g), randn_like(re, g))
         return x + std * noise

@@ -13,6 +13,15 @@ from .quantizer import adc_index, dac, quantize_index, rsin
 Z_MIN, Z_MAX = -1.0, 1.0  # range of the tanh-bounded compressor output
 
 
+def surrogate_link(z: Tensor, noise: Tensor, bits: int, r: int = 3) -> Tensor:
+    """The training surrogate of the digital link (eqs. 23-24): ``g^-1(R_sin(g(z), r) + noise)``.
+
+    ``noise`` is the real Gaussian noise already scaled to the link's noise power ``N0`` (in
+    index units), shaped like ``z``. Modulation is bypassed; differentiable.
+    """
+    return dac(rsin(adc_index(z, bits, Z_MIN, Z_MAX), r) + noise, bits, Z_MIN, Z_MAX)
+
+
 class DigitalLink(nn.Module):
     """Per-device digital link, ``forward(z [B, K, a]) -> z_hat [B, K, a]``.
 
@@ -71,20 +80,20 @@ class DigitalLink(nn.Module):
         """Change the SNR of all links (float) or of each link (``K`` floats)."""
         self.awgn.set_snr(snr_db)
 
-    def forward(self, z: Tensor) -> Tensor:
+    def forward(self, z: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """``generator``: this call's noise (default the block's own, else the global RNG)."""
         self.awgn._check(z)
-        return self._surrogate(z) if self.training else self._transmit(z)
+        g = generator or self.generator
+        return self._surrogate(z, g) if self.training else self._transmit(z, g)
 
-    def _surrogate(self, z: Tensor) -> Tensor:
-        idx = rsin(adc_index(z, self.bits, Z_MIN, Z_MAX), self.r)
-        noisy = idx + self.awgn._std(idx) * randn_like(idx, self.generator)
-        return dac(noisy, self.bits, Z_MIN, Z_MAX)
+    def _surrogate(self, z: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        return surrogate_link(z, self.awgn._std(z) * randn_like(z, generator), self.bits, self.r)
 
     @torch.no_grad()
-    def _transmit(self, z: Tensor) -> Tensor:
+    def _transmit(self, z: Tensor, generator: torch.Generator | None = None) -> Tensor:
         idx = quantize_index(z, self.bits, Z_MIN, Z_MAX)  # [B, K, a]
         b = index_to_bits(idx, self.bits).flatten(-2)  # [B, K, a * bits]
-        y = self.awgn(self.mapper(b))  # [B, K, ceil(a * bits / m)]
+        y = self.awgn(self.mapper(b), generator)  # [B, K, ceil(a * bits / m)]
         b_hat = self.demapper(y, num_bits=b.shape[-1])
         idx_hat = bits_to_index(b_hat.unflatten(-1, (-1, self.bits)))
         return dac(idx_hat, self.bits, Z_MIN, Z_MAX).to(z.dtype)

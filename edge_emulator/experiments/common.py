@@ -21,9 +21,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from ..adapt import METHODS, AdaptConfig
-from ..adapt.data import unlabeled
-from ..adapt.run import evaluate_logits, make_target_evaluator
+from ..adapt.job import logits_of
 from ..config import SystemConfig, write_json
 from ..models import EdgeInferenceSystem
 from ..models.extractor import FEATURE_DIMS
@@ -122,51 +120,18 @@ def system_config(classes: list[str], *, backbone: str, weights: str, cr: float,
                         bits=bits)
 
 
-def split(fs, seed: int):
-    from ..pipeline import split_source
-
-    return split_source(fs, 0.1, seed)
-
-
-def fit(method: str, system_cfg: SystemConfig, train, target, cfg: AdaptConfig, *, curves_target=None,
-        curve_snr=None, context: dict | None = None):
-    """Train ``method``; returns (system, history dict, seconds). Curves use ``curves_target`` labels only to report."""
-    ctx = dict(context or {})
-    if curves_target is not None and cfg.eval_every:
-        ctx["evaluate_target"] = make_target_evaluator(curves_target, curve_snr, cfg.seed, cfg.device)
-    t0 = time.perf_counter()
-    system, hist = METHODS[method](system_cfg, train, unlabeled(target), cfg, context=ctx)
-    return system, hist, time.perf_counter() - t0
-
-
-def accuracy_at(system, data, snr_db: Sequence[float] | float, seed: int, device: str = "cpu",
-                logits: torch.Tensor | None = None) -> tuple[float, np.ndarray]:
-    """Accuracy (0..1) and predictions of ``system`` on ``data`` deployed at ``snr_db``."""
-    if logits is None:
-        k = system.cfg.num_devices
-        snr = [float(snr_db)] * k if isinstance(snr_db, (int, float)) else list(snr_db)
-        logits, _ = evaluate_logits(system, data, snr, seed + 424242, device)
-    pred = logits.argmax(1)
-    return float((pred == data.y).float().mean()), pred.numpy()
-
-
 @torch.no_grad()
 def received_features(system, data, snr_db, seed: int, n_max: int = 700) -> tuple[np.ndarray, np.ndarray]:
     """z_hat (flattened [N, K*a_out]) of a class-balanced subsample of ``data`` at ``snr_db`` (for t-SNE)."""
     gen = torch.Generator().manual_seed(seed)
     idx = torch.randperm(len(data), generator=gen)[:n_max].sort().values
-    x, y = data.x[idx], data.y[idx]
-    old = [float(v) for v in system.channel.snr_db.tolist()]
-    system.set_snr([float(snr_db)] * system.cfg.num_devices if isinstance(snr_db, (int, float)) else list(snr_db))
-    system.eval()
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        _, z = system.forward_features(x, return_received=True)
-    system.set_snr(old)
-    return z.flatten(1).numpy(), y.numpy()
+    k = system.cfg.num_devices
+    snr = [float(snr_db)] * k if isinstance(snr_db, (int, float)) else list(snr_db)
+    _, z = logits_of(system, data.x[idx], snr, seed, return_received=True)
+    return z.numpy(), data.y[idx].numpy()
 
 
-def thin_history(hist: list[dict], keys=("stage", "epoch", "loss", "ce", "lmmd", "adv", "kd", "kd_kept",
+def thin_history(hist: list[dict], keys=("stage", "epoch", "loss", "ce", "lmmd", "lmmd_estimate", "adv", "kd", "kd_kept",
                                         "train_accuracy", "target_accuracy", "seconds", "grad_norm")) -> list[dict]:
     return [{k: r[k] for k in keys if k in r} for r in hist]
 

@@ -49,22 +49,22 @@ def plot_lines(panels: dict[str, dict[str, tuple[Sequence[float], Sequence[float
 
 
 def plot_curves(histories: dict[str, list[dict]], path: Path, title: str = "") -> Path:
-    """Training loss and target accuracy per epoch for each named history (like the paper's Fig. trend)."""
+    """Training loss and the LMMD estimate (alignment) per epoch for each named history (like the paper's Fig. trend)."""
     plt = _plt()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.5, 4.0))
     for name, hist in histories.items():
         ep = np.arange(1, len(hist) + 1)
         a1.plot(ep, [r.get("loss", np.nan) for r in hist], label=LABELS.get(name, name))
-        acc = [(i + 1, 100 * r["target_accuracy"]) for i, r in enumerate(hist) if "target_accuracy" in r]
-        if acc:
-            a2.plot(*zip(*acc), label=LABELS.get(name, name))
+        est = [(i + 1, r["lmmd_estimate"]) for i, r in enumerate(hist) if "lmmd_estimate" in r]
+        if est:
+            a2.plot(*zip(*est), label=LABELS.get(name, name))
         stages = [r.get("stage") for r in hist]
         if "s2" in stages:
             b = stages.index("s2")
             for ax in (a1, a2):
                 ax.axvline(b + 0.5, color="gray", linestyle=":", linewidth=1)
     a1.set_xlabel("epoch"), a1.set_ylabel("training loss"), a1.set_yscale("log"), a1.grid(alpha=0.3)
-    a2.set_xlabel("epoch"), a2.set_ylabel("target accuracy (%)"), a2.grid(alpha=0.3)
+    a2.set_xlabel("epoch"), a2.set_ylabel("LMMD estimate (no i=j terms)"), a2.grid(alpha=0.3)
     a1.legend(fontsize=8), a2.legend(fontsize=8)
     if title:
         fig.suptitle(title)

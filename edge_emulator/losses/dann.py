@@ -156,19 +156,22 @@ class DomainAdversarialLoss(nn.Module):
         self.domain_accuracy: float = float("nan")
 
     def forward(self, f_s: Tensor, f_t: Tensor) -> Tensor:
-        if f_s.dim() != 2 or f_t.dim() != 2:
+        """Scalar for ``[n, d]`` features; ``[M]`` for ``[M, n, d]`` (M stacked models, each with its
+        own discriminator: ``discriminator`` must then map ``[M, n, d]`` to ``[M, n, 1]``)."""
+        if f_s.dim() not in (2, 3) or f_s.dim() != f_t.dim():
             raise ValueError(f"features must be 2-D [n, d], got {tuple(f_s.shape)} and {tuple(f_t.shape)}")
-        if f_s.shape[0] == 0 or f_t.shape[0] == 0:
+        if f_s.shape[-2] == 0 or f_t.shape[-2] == 0:
             raise ValueError("DomainAdversarialLoss needs at least one source and one target sample")
-        ns = f_s.shape[0]
-        d = self.discriminator(self.grl(torch.cat([f_s, f_t], dim=0))).reshape(-1)
-        if d.shape[0] != ns + f_t.shape[0]:
-            raise ValueError(f"discriminator must output one logit per sample, got {d.shape[0]} "
-                             f"for {ns + f_t.shape[0]} samples")
-        d_s, d_t = d[:ns], d[ns:]
-        loss_s = F.binary_cross_entropy_with_logits(d_s, torch.ones_like(d_s))
-        loss_t = F.binary_cross_entropy_with_logits(d_t, torch.zeros_like(d_t))
+        ns, nt = f_s.shape[-2], f_t.shape[-2]
+        d = self.discriminator(self.grl(torch.cat([f_s, f_t], dim=-2)))
+        d = d.reshape(*f_s.shape[:-2], -1)
+        if d.shape[-1] != ns + nt:
+            raise ValueError(f"discriminator must output one logit per sample, got {d.shape[-1]} "
+                             f"for {ns + nt} samples")
+        d_s, d_t = d[..., :ns], d[..., ns:]
+        loss_s = F.binary_cross_entropy_with_logits(d_s, torch.ones_like(d_s), reduction="none").mean(-1)
+        loss_t = F.binary_cross_entropy_with_logits(d_t, torch.zeros_like(d_t), reduction="none").mean(-1)
         with torch.no_grad():
-            acc = 0.5 * ((d_s > 0).float().mean() + (d_t <= 0).float().mean())
-        self.domain_accuracy = float(acc)
+            acc = 0.5 * ((d_s > 0).float().mean(-1) + (d_t <= 0).float().mean(-1))
+        self.domain_accuracy = float(acc) if acc.dim() == 0 else acc
         return 0.5 * (loss_s + loss_t)

@@ -44,7 +44,7 @@ class MaskedDistillationLoss(nn.Module):
 
     ``forward(student_logits [n, C], teacher_logits [n, C]) -> scalar``. After each call,
     ``kept_fraction`` (float in ``[0, 1]``), ``num_kept`` (int) and ``last_mask`` (``[n]``
-    bool) describe the mask, for logging.
+    bool) describe the mask, for logging (tensors with a leading ``M`` when stacked).
     """
 
     def __init__(self, epsilon: float = 0.6, direction: str = "hinton") -> None:
@@ -60,27 +60,33 @@ class MaskedDistillationLoss(nn.Module):
         self.last_mask: Tensor | None = None
 
     def forward(self, student_logits: Tensor, teacher_logits: Tensor) -> Tensor:
-        if student_logits.dim() != 2 or student_logits.shape != teacher_logits.shape:
+        """Scalar for ``[n, C]`` logits; ``[M]`` (one loss per stacked model) for ``[M, n, C]``."""
+        if student_logits.dim() not in (2, 3) or student_logits.shape != teacher_logits.shape:
             raise ValueError(
-                f"student and teacher logits must both be [n, C] of the same shape, got "
+                f"student and teacher logits must both be [n, C] (or [M, n, C]) of the same shape, got "
                 f"{tuple(student_logits.shape)} and {tuple(teacher_logits.shape)}"
             )
-        log_p_tc = F.log_softmax(teacher_logits.detach(), dim=1)
+        if student_logits.dim() == 2:
+            out = self.forward(student_logits.unsqueeze(0), teacher_logits.unsqueeze(0))
+            self.last_mask = self.last_mask[0]
+            self.num_kept = int(self.num_kept[0])
+            self.kept_fraction = float(self.kept_fraction[0])
+            return out[0]
+        log_p_tc = F.log_softmax(teacher_logits.detach(), dim=-1)
         p_tc = log_p_tc.exp()
-        mask = confidence_mask(p_tc, self.epsilon)
-        n = mask.shape[0]
-        kept = int(mask.sum())
+        mask = p_tc.max(dim=-1).values > self.epsilon  # confidence_mask, per model
+        n = mask.shape[1]
+        kept = mask.sum(1)
         self.last_mask = mask
         self.num_kept = kept
-        self.kept_fraction = kept / n if n else 0.0
-        if kept == 0:
-            return student_logits.sum() * 0.0
-        log_p_st = F.log_softmax(student_logits[mask], dim=1)
+        self.kept_fraction = kept.to(student_logits.dtype) / n if n else torch.zeros_like(kept, dtype=torch.float)
+        log_p_st = F.log_softmax(student_logits, dim=-1)
         if self.direction == "hinton":
-            per_sample = -(p_tc[mask] * log_p_st).sum(1)
+            per_sample = -(p_tc * log_p_st).sum(-1)
         else:
-            per_sample = -(log_p_st.exp() * log_p_tc[mask]).sum(1)
-        return per_sample.mean()
+            per_sample = -(log_p_st.exp() * log_p_tc).sum(-1)
+        m = mask.to(per_sample.dtype)
+        return (per_sample * m).sum(1) / kept.clamp_min(1).to(per_sample.dtype)
 
     def extra_repr(self) -> str:
         return f"epsilon={self.epsilon}, direction={self.direction!r}"

@@ -182,3 +182,28 @@ class MultipleGaussianKernel(nn.Module):
 
     def extra_repr(self) -> str:
         return f"kernel_mul={self.kernel_mul}, kernel_num={self.kernel_num}, fix_sigma={self.fix_sigma}"
+
+
+def stacked_kernel_matrix(u: Tensor, kernel_mul: float = 2.0, kernel_num: int = 5,
+                          fix_sigma: Optional[float] = None) -> Tensor:
+    """:func:`gaussian_kernel_matrix` for ``M`` independent joint batches at once.
+
+    ``u [M, n, d]`` (each ``u[m] = [x_m; y_m]``) -> ``[M, n, n]``; every batch gets its own DSAN
+    bandwidths from its own mean pairwise distance, so ``out[m]`` equals
+    ``gaussian_kernel_matrix(x_m, y_m)``. Used to train several models in one pass.
+    """
+    if u.dim() != 3:
+        raise ValueError(f"u must be [M, n, d], got shape {tuple(u.shape)}")
+    n = u.shape[1]
+    sq = u.pow(2).sum(-1)
+    d = (sq.unsqueeze(2) + sq.unsqueeze(1) - 2.0 * (u @ u.transpose(1, 2))).clamp_min(0.0)
+    d = d.masked_fill(torch.eye(n, dtype=torch.bool, device=u.device), 0.0)
+    if fix_sigma is not None:
+        base = torch.full((u.shape[0],), 2.0 * float(fix_sigma) ** 2, dtype=d.dtype, device=d.device)
+    else:
+        base = (d.detach().sum((1, 2)) / max(n * n - n, 1)).clamp_min(_MIN_BANDWIDTH)
+    base = base / (kernel_mul ** (kernel_num // 2))
+    out = torch.zeros_like(d)
+    for i in range(kernel_num):
+        out = out + torch.exp(-d / (base * kernel_mul**i).view(-1, 1, 1))
+    return out

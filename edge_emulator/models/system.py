@@ -97,11 +97,15 @@ class EdgeInferenceSystem(nn.Module):
     def encode_features(self, f: torch.Tensor) -> torch.Tensor:
         return self.compressors(self.normalizer(f))
 
-    def forward_features(self, f: torch.Tensor, return_received: bool = False):
-        """[B, K, a_in] features -> logits (and the received z_hat for alignment losses)."""
-        z_hat = self.channel(self.encode_features(f))
+    def forward_features(self, f: torch.Tensor, return_received: bool = False,
+                         generator: torch.Generator | None = None):
+        """[B, K, a_in] features -> logits (and the received z_hat for alignment losses).
+
+        ``generator``: the channel noise of this call (default: the global RNG).
+        """
+        z_hat = self.channel(self.encode_features(f), generator)
         logits = self.decoder(z_hat)
         return (logits, z_hat) if return_received else logits
 
-    def forward(self, views: torch.Tensor, return_received: bool = False):
-        return self.forward_features(self.extract(views), return_received)
+    def forward(self, views: torch.Tensor, return_received: bool = False, generator: torch.Generator | None = None):
+        return self.forward_features(self.extract(views), return_received, generator)

@@ -24,11 +24,12 @@ def infinite_indices(n: int, batch_size: int, generator: torch.Generator) -> Ite
         yield from batch_indices(n, min(batch_size, n), generator, drop_last=True)
 
 
-def forward(system: nn.Module, x: torch.Tensor, return_received: bool = False):
-    """Logits from features [B, K, a_in] or from views [B, K, 3, h, w]."""
+def forward(system: nn.Module, x: torch.Tensor, return_received: bool = False,
+            generator: torch.Generator | None = None):
+    """Logits from features [B, K, a_in] or from views [B, K, 3, h, w]; noise from ``generator``."""
     if x.dim() == 3:
-        return system.forward_features(x, return_received)
-    return system(x, return_received)
+        return system.forward_features(x, return_received, generator)
+    return system(x, return_received, generator)
 
 
 def make_optimizer(system: nn.Module, cfg: TrainConfig, extra: list[nn.Module] | None = None,
@@ -57,8 +58,12 @@ def set_train_mode(system: nn.Module, cfg: TrainConfig) -> None:
 
 
 @torch.no_grad()
-def predict(system: nn.Module, data, batch_size: int = 256, device: str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
-    """(logits [N, C], labels [N]) for a whole FeatureSet / ViewSet, in eval mode (real modem)."""
+def predict(system: nn.Module, data, batch_size: int = 256, device: str = "cpu",
+            generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(logits [N, C], labels [N]) for a whole FeatureSet / ViewSet, in eval mode (real modem).
+
+    ``generator``: the channel noise (a CPU ``torch.Generator``; default the global RNG).
+    """
     was_training = system.training
     system.eval()
     outs, ys = [], []
@@ -66,7 +71,7 @@ def predict(system: nn.Module, data, batch_size: int = 256, device: str = "cpu")
     for i in range(0, n, batch_size):
         idx = torch.arange(i, min(n, i + batch_size))
         x, y = data.batch(idx)
-        outs.append(forward(system, x.to(device)).cpu())
+        outs.append(forward(system, x.to(device), generator=generator).cpu())
         ys.append(y)
     system.train(was_training)
     return torch.cat(outs), torch.cat(ys)
