@@ -133,6 +133,7 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
             rt.tick()
             rt.stop.wait(0.05)
         state["state"] = "streaming"
+        rt.publish_status(force=True)  # its clock (fps, t0) reaches the server before its first frame
         t_start = time.time()
         nxt = clock.frame_at(time.time() + 0.25) + 1
         last_fetch = time.monotonic()
