@@ -265,10 +265,8 @@ def up(
 
 def run_demo(out: Path, duration: float = 150.0) -> dict:
     """`make demo`: `up --devices 4` on the built-in data, bounded in time; prints the summary."""
-    from ..emulator.up import UpOptions, run_up
+    from ..emulator.up import demo_options, run_up
 
-    r = run_up(UpOptions(devices=4, out=Path(out), duration=duration, adapt_after=80, adapt_epochs=30,
-                         finetune_epochs=10, after_redeploy=40.0),
-               say=lambda s: console.print(s, highlight=False))
+    r = run_up(demo_options(out, duration), say=lambda s: console.print(s, highlight=False))
     print_report(r)
     return r

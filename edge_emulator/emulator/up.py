@@ -74,6 +74,16 @@ class UpOptions:
     extra_device_args: list[str] = field(default_factory=list)
 
 
+def demo_options(out: Path, duration: float = 150.0, **overrides) -> UpOptions:
+    """What ``make demo`` (``edge-emu demo``) runs: ``up --devices 4`` on the built-in data, the source
+    model trained first on ``render`` (MobileNetV2 ImageNet features when they resolve), the devices
+    replaying ``clutter`` over harsher links, one live redeploy, stopped 40 s after it."""
+    kw = dict(devices=4, out=Path(out), duration=duration, adapt_after=80, adapt_epochs=30, finetune_epochs=10,
+              after_redeploy=40.0)
+    kw.update(overrides)
+    return UpOptions(**kw)
+
+
 class Stopped(Exception):
     pass
 
@@ -417,6 +427,9 @@ def _report(o: UpOptions, ckpt: Path, meta: dict, monitor, stats_dir: Path, K: i
         "wall_seconds": time.time() - t_start,
         "checkpoint": str(ckpt),
         "backbone": meta["system"]["backbone"],
+        "backbone_weights": meta["system"].get("weights"),
+        # the model version every party ended on (its last stats): the redeploy reached them all?
+        "party_versions": {**{f"device/{k}": dev[k].get("version") for k in range(K)}, "server": server.get("version")},
         "source_domain": meta.get("source"),
         "target_domain": dev[0].get("domain"),
         "source_model": {k: m_source.get(k) for k in ("source_accuracy", "target_accuracy", "train_seconds")} if m_source else None,

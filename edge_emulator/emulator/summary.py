@@ -1,0 +1,74 @@
+"""The plain-language summary of an ``up`` report: what ``make demo`` ends with.
+
+It says, in a few sentences a newcomer reads at once: what the source model learned, how well the
+live system did on the new domain before adaptation, what the adaptation service learned from
+(unlabeled frames only) and how well the new version did, and whether the rollout was clean:
+the new version live on every party, frames lost, frames decoded across versions.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
+def adaptation_gain_points(r: dict[str, Any]) -> float | None:
+    """Live accuracy of the last version minus version 0's, in percentage points (None: no redeploy)."""
+    if r.get("accuracy_before") is None or r.get("accuracy_after") is None:
+        return None
+    return 100.0 * (r["accuracy_after"] - r["accuracy_before"])
+
+
+def live_everywhere(r: dict[str, Any]) -> bool:
+    """Every device and the server ended on the last version, and it is not version 0."""
+    pv = r.get("party_versions") or {}
+    final = r["versions"][-1]["version"] if r.get("versions") else 0
+    return final > 0 and len(pv) == r["devices"] + 1 and all(v == final for v in pv.values())
+
+
+def summary_lines(r: dict[str, Any]) -> list[str]:
+    K = r["devices"]
+    src, tgt = r.get("source_domain") or "the source domain", r.get("target_domain") or "the target domain"
+    links = ", ".join(f"{s:g}" for s in r.get("link_snr_db") or [])
+    src_snr = r.get("source_snr_db") or []
+    src_snr_s = f"{src_snr[0]:g} dB" if src_snr and len(set(src_snr)) == 1 else ", ".join(f"{s:g}" for s in src_snr)
+    sm = r.get("source_model") or {}
+    v0 = next((v for v in r.get("versions", []) if v["version"] == 0), None)
+    last = r["versions"][-1] if r.get("versions") else None
+    lines = []
+    if r.get("backbone_weights") == "none":
+        lines.append(f"NOTE: random-init {r.get('backbone')} features (no ImageNet weights found): do not expect "
+                     "adaptation to show.")
+    held = f" ({_pct(sm.get('source_accuracy'))} on held-out {src} images)" if sm.get("source_accuracy") is not None else ""
+    lines.append(f"1. A source model ({r.get('backbone')}) learned the classes from labeled '{src}' images at "
+                 f"{src_snr_s}{held}.")
+    lines.append(f"2. {K} camera processes streamed '{tgt}', a domain it was not trained on, over noisier links "
+                 f"({links} dB): {_pct(r.get('accuracy_before'))} correct before adaptation "
+                 f"(version 0, {v0['frames'] if v0 else 0} frames).")
+    gain = adaptation_gain_points(r)
+    if gain is None:
+        lines.append(f"3. No new version was rolled out during the run (adaptation needs {r.get('adapt_after')} "
+                     f"unlabeled frames; {r.get('target_samples') or 0} collected): see {r.get('report_path')} "
+                     "and the adapter log.")
+    else:
+        lines.append(f"3. The adaptation service learned from {r.get('target_samples') or r.get('adapt_after')} "
+                     f"unlabeled '{tgt}' frames (no labels) and rolled version {last['version']} out live: "
+                     f"{_pct(r.get('accuracy_after'))} correct after adaptation ({last['frames']} frames), "
+                     f"{gain:+.1f} points.")
+    rd = r.get("redeploy_seconds")
+    where = ("live on every party (" + f"{K} devices and the server)" if live_everywhere(r)
+             else "NOT live on every party: " + ", ".join(f"{p} v{v}" for p, v in (r.get("party_versions") or {}).items()))
+    if gain is not None:
+        lines.append(f"4. Version {last['version']} is {where}"
+                     + (f", {rd:.2f} s after training ended" if rd is not None else "") + "; "
+                     f"frames lost: {r['frames_lost']}, frames mixing versions: {r['mismatched_version_frames']}, "
+                     f"rejected messages: {r['rejected_messages']['total']}.")
+    else:
+        lines.append(f"4. Frames lost: {r['frames_lost']}, frames mixing versions: {r['mismatched_version_frames']}.")
+    if r.get("wall_seconds") is not None:
+        m, s = divmod(int(round(r["wall_seconds"])), 60)
+        lines.append(f"Whole run: {m} min {s:02d} s (source training included). Report: {r.get('report_path')}")
+    return lines
