@@ -8,10 +8,12 @@ One SQLite database (``sqlite3``, standard library) in WAL mode, one row per acc
 ``(frame, device, f)``, checked whenever a row is read. No label is ever stored.
 
 * **Durability.** :meth:`OfferStore.add` returns True only once the row's transaction has
-  committed. With ``fsync=True`` (the default) the database runs ``synchronous=FULL``: in WAL
-  mode that syncs the write-ahead log at every commit, so an acknowledged offer survives a
-  SIGKILL *and* an OS crash or power loss (one fsync per offer; the emulator's offer rate is a
-  few dozen a second). ``fsync=False`` runs ``synchronous=NORMAL``: still safe against a killed
+  committed, so an acknowledged offer survives the process being killed (SIGKILL; tested by
+  the emulator's fault tests). With ``fsync=True`` (the default) the database runs
+  ``synchronous=FULL``: in WAL mode SQLite then syncs the write-ahead log at every commit, which
+  by SQLite's documentation also keeps it through an OS crash or power loss (not tested here);
+  the price is one fsync per offer (3-4 ms on the shared test machine; the emulator offers a few
+  dozen a second). ``fsync=False`` runs ``synchronous=NORMAL``: as safe against a killed
   process, but the last commits may be lost on a power failure.
 * **Failed writes.** A write that fails (disk full, I/O error) is rolled back by SQLite, counted
   in ``write_errors`` and reported as :class:`StoreWriteError`; nothing is acknowledged and no
