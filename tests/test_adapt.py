@@ -1,18 +1,23 @@
-"""Adaptation methods: DASEIN beats Test-d under a channel change, every method runs, metrics.json,
-target labels never reach training, and the CLI's one-line errors."""
+"""Adaptation: DASEIN beats Test-d under a channel change, every method runs through the one job,
+stacked training equals one-by-one training, presets and flags, label-free selection, target
+labels never reach training or selection, and the CLI's one-line errors."""
 
 from __future__ import annotations
 
+import copy
 import json
 
 import pytest
 import torch
 from typer.testing import CliRunner
 
-from edge_emulator.adapt import METHODS, AdaptConfig, run_adapt
+from edge_emulator.adapt import METHODS, PRESETS, AdaptConfig, AdaptJob, report, run_job
 from edge_emulator.adapt.data import UnlabeledSet
+from edge_emulator.adapt.engine import Schedule
+from edge_emulator.adapt.select import parse_grid
 from edge_emulator.cache import FeatureSet
 from edge_emulator.cli import app
+from edge_emulator.config import SystemConfig
 
 runner = CliRunner()
 C, K, A_IN = 4, 4, 48
@@ -41,61 +46,131 @@ def _domains(seed: int = 0, n_s: int = 160, n_t: int = 160):
     return make(n_s, 0.0, 1.0), make(n_t, 0.35, 0.8)
 
 
+def _sys(cr=0.25, snr=5.0, channel="analog") -> SystemConfig:
+    return SystemConfig(num_classes=C, classes=[f"c{i}" for i in range(C)], num_devices=K, backbone="resnet18",
+                        weights="imagenet", feature_dim=A_IN, cr=cr, channel=channel, snr_db=snr)
+
+
+def _cfg(**kw) -> AdaptConfig:
+    base = dict(epochs=2, finetune_epochs=1, batch_size=16, val_fraction=0.0, eval_draws=1)
+    base.update(kw)
+    return AdaptConfig(**base)
+
+
 def _acc(system, data) -> float:
-    torch.manual_seed(123)
-    with torch.no_grad():
-        return float((system.forward_features(data.x).argmax(1) == data.y).float().mean())
+    rows_sys = copy.deepcopy(system)
+    from edge_emulator.adapt.job import accuracy_draws
+
+    return accuracy_draws(rows_sys, data, rows_sys.cfg.snr_db, 123, 1)[0]
 
 
 def test_dasein_beats_test_d_at_a_harsh_target_snr():
     src, tgt = _domains()
     gains = []
     for seed in (0, 1):
-        cfg = AdaptConfig(epochs=12, finetune_epochs=8, seed=seed, eval_every=0)
-        kw = dict(cfg=cfg, cr=0.5, snr_source=5.0, snr_target=-15.0, backbone="resnet18", weights="imagenet")
-        base, _ = run_adapt(src, tgt, method="test-d", **kw)
-        ada, hist = run_adapt(src, tgt, method="dasein", **kw)
-        assert [r["stage"] for r in hist["epochs"]] == ["s1"] * 12 + ["s2"] * 8
+        cfg = _cfg(epochs=12, finetune_epochs=8, seed=seed)
+        base = run_job(AdaptJob("test-d", _sys(0.5), cfg, snr_target=[-15.0] * K), src, tgt).system
+        res = run_job(AdaptJob("dasein", _sys(0.5), cfg, snr_target=[-15.0] * K), src, tgt)
+        ada = res.system
+        assert [r["stage"] for r in res.candidates[0].history["epochs"]] == ["s1"] * 12 + ["s2"] * 8
         assert ada.channel.snr_db.tolist() == [-15.0] * K and base.channel.snr_db.tolist() == [-15.0] * K
         gains.append(_acc(ada, tgt) - _acc(base, tgt))
-    # measured gains 0.09-0.15 on seeds 0-3; the test-d model reaches 0.55-0.61
     assert min(gains) > 0.03 and sum(gains) / len(gains) > 0.06, gains
 
 
 @pytest.mark.parametrize("method", ["test-d", "dann", "dasein-s1", "dasein"])
 def test_every_method_runs(method):
     src, tgt = _domains(n_s=48, n_t=40)
-    cfg = AdaptConfig(epochs=2, finetune_epochs=1, eval_every=1)
-    system, hist = run_adapt(src, tgt, method=method, cfg=cfg, cr=0.25, snr_target=-5.0, backbone="resnet18",
-                             weights="imagenet", curves=True, target_labels=tgt)
-    rows = hist["epochs"]
-    assert len(rows) == (3 if method == "dasein" else 2)
-    assert all("loss" in r and "target_accuracy" in r for r in rows)
-    assert not system.training
+    res = run_job(AdaptJob(method, _sys(), _cfg(), seeds=2,
+                           snr_target=[-5.0] * K), src, tgt)
+    assert len(res.candidates) == 2
+    for c in res.candidates:
+        rows = c.history["epochs"]
+        assert len(rows) == (3 if method == "dasein" else 2)
+        assert all("loss" in r and "train_accuracy" in r for r in rows)
+        assert not c.system.training and c.system.channel.snr_db.tolist() == [-5.0] * K
 
 
 def test_digital_dasein_uses_e_f_10_by_default():
     src, tgt = _domains(n_s=32, n_t=32)
-    cfg = AdaptConfig(epochs=1, eval_every=0)
-    _, hist = run_adapt(src, tgt, method="dasein", cfg=cfg, cr=0.25, channel="digital", snr_target=0.0,
-                        backbone="resnet18", weights="imagenet")
-    assert sum(r["stage"] == "s2" for r in hist["epochs"]) == 10
+    res = run_job(AdaptJob("dasein", _sys(channel="digital"), _cfg(epochs=1, finetune_epochs=None),
+                           snr_target=[0.0] * K), src, tgt)
+    assert sum(r["stage"] == "s2" for r in res.candidates[0].history["epochs"]) == 10
 
 
-def test_target_labels_never_reach_training():
-    src, tgt = _domains(n_s=64, n_t=48)
-    shuffled = FeatureSet(tgt.x.clone(), tgt.y[torch.randperm(len(tgt), generator=torch.Generator().manual_seed(5))],
-                          "d", tgt.classes)
-    states = []
-    for t in (tgt, shuffled):
-        cfg = AdaptConfig(epochs=3, finetune_epochs=2, eval_every=1)
-        # curves on: the labels are read to report accuracy, which must not change training
-        system, hist = run_adapt(src, t, method="dasein", cfg=cfg, cr=0.25, snr_target=-10.0, backbone="resnet18",
-                                 weights="imagenet", curves=True, target_labels=t)
-        states.append(system.head_state_dict())
-    for k in states[0]:
-        assert torch.equal(states[0][k], states[1][k]), k
+def _params(system):
+    return torch.cat([v.flatten() for v in system.head_state_dict().values() if v.dtype.is_floating_point])
+
+
+@pytest.mark.parametrize("method", ["dasein-s1", "dasein"])
+def test_stacked_training_equals_one_by_one(method):
+    """Three seeds stacked in one pass give the parameters of three separate runs (50 steps each)."""
+    src, tgt = _domains(n_s=160, n_t=160)
+    # 160 // 16 = 10 steps an epoch: 5 epochs = 50 steps of step 1 (and 1 epoch = 10 of step 2)
+    cfg = _cfg(epochs=5, finetune_epochs=1, lambda_uda=0.5)
+    together = run_job(AdaptJob(method, _sys(), cfg, seeds=3, snr_target=[-5.0] * K), src, tgt).candidates
+    for c in together:
+        one_cfg = copy.deepcopy(cfg)
+        one_cfg.seed = c.seed
+        alone = run_job(AdaptJob(method, _sys(), one_cfg, seeds=1, snr_target=[-5.0] * K), src, tgt).candidates[0]
+        assert (_params(c.system) - _params(alone.system)).abs().max() < 1e-5
+        assert abs(_acc(c.system, tgt) - _acc(alone.system, tgt)) <= 0.005
+
+
+def test_grid_candidates_are_independent_of_their_neighbours():
+    src, tgt = _domains(n_s=64, n_t=64)
+    grid = parse_grid("lambda_uda=0,0.5")
+    both = run_job(AdaptJob("dasein-s1", _sys(), _cfg(), grid=grid), src, tgt).candidates
+    solo = run_job(AdaptJob("dasein-s1", _sys(), _cfg(lambda_uda=0.5)), src, tgt).candidates[0]
+    assert [c.params for c in both] == [{"lambda_uda": 0.0}, {"lambda_uda": 0.5}]
+    assert (_params(both[1].system) - _params(solo.system)).abs().max() < 1e-5
+    # lambda 0 is source-only training: the same as test-d
+    td = run_job(AdaptJob("test-d", _sys(), _cfg()), src, tgt).candidates[0]
+    assert (_params(both[0].system) - _params(td.system)).abs().max() < 1e-5
+
+
+def _shuffled(fs: FeatureSet) -> FeatureSet:
+    perm = torch.randperm(len(fs), generator=torch.Generator().manual_seed(5))
+    return FeatureSet(fs.x.clone(), fs.y[perm], "d", fs.classes)
+
+
+@pytest.mark.parametrize("validator", ["im", "snd", "dev", "src-acc"])
+def test_selection_never_reads_target_labels(validator):
+    src, tgt = _domains(n_s=80, n_t=64)
+    choices, states = [], []
+    for t in (tgt, _shuffled(tgt)):
+        job = AdaptJob("dasein", _sys(), _cfg(val_fraction=0.2), seeds=2, snr_target=[-10.0] * K, select=validator,
+                       grid=parse_grid("lambda_uda=0,0.1,1"))
+        res = run_job(job, src, t)
+        rows = report(res, src, t)  # the reporting reads the labels; the choice must not depend on them
+        choices.append([(c.seed, c.params["lambda_uda"]) for c in res.candidates if c.chosen])
+        states.append([_params(c.system) for c in res.candidates])
+        assert sum(r["chosen"] for r in rows) == 2
+        assert all(validator in r["scores"] and "target_accuracy" in r for r in rows)
+    assert choices[0] == choices[1]
+    for a, b in zip(*states):
+        assert torch.equal(a, b)
     assert not hasattr(UnlabeledSet(tgt), "y")
+
+
+def test_presets_and_overrides():
+    p = AdaptConfig.from_preset("paper")
+    assert (p.lambda_uda, p.batch_size, p.epochs, p.steps_per_epoch, p.kd_direction) == (0.1, 16, 100, "source", "paper")
+    d = AdaptConfig.from_preset("dsan", batch_size=8, lambda_uda=None)
+    assert (d.lambda_uda, d.batch_size, d.epochs, d.steps_per_epoch, d.val_fraction) == (0.5, 8, 30, "max", 0.0)
+    assert set(PRESETS) == {"paper", "dsan"}
+    assert Schedule(epochs=1, batch_size=32, steps_per_epoch="max").steps(100, 1000) == 31
+    assert Schedule(epochs=1, batch_size=32, steps_per_epoch="source").steps(100, 1000) == 3
+
+
+def test_evaluation_leaves_the_global_rng_alone():
+    """Evaluation noise has its own generator (the CUDA-only bug: it used to reseed every device)."""
+    src, tgt = _domains(n_s=32, n_t=32)
+    res = run_job(AdaptJob("test-d", _sys(), _cfg(epochs=1)), src, tgt)
+    torch.manual_seed(77)
+    before = torch.random.get_rng_state()
+    report(res, src, tgt)
+    assert torch.equal(before, torch.random.get_rng_state())
 
 
 def test_adapt_cli_writes_checkpoint_and_metrics(builtin_small, tmp_path):
@@ -103,18 +178,33 @@ def test_adapt_cli_writes_checkpoint_and_metrics(builtin_small, tmp_path):
     r = runner.invoke(app, ["adapt", "--method", "dasein", "--data", str(builtin_small), "--source", "render",
                             "--target", "webcam", "--out", str(out), "--backbone", "resnet18", "--weights", "none",
                             "--epochs", "2", "--finetune-epochs", "1", "--seeds", "2", "--snr-target", "-10",
-                            "--cr", "0.25"], catch_exceptions=False)
+                            "--cr", "0.25", "--select", "auto", "--grid", "lambda_uda=0,0.5", "--batch-size", "8",
+                            "--lambda2", "0.4", "--eval-draws", "2"], catch_exceptions=False)
     assert r.exit_code == 0, r.output
     m = json.loads((out / "metrics.json").read_text())
-    for key in ("method", "source", "target", "channel", "cr", "bits", "snr_db_source", "snr_db_target",
-                "target_accuracy", "target_accuracy_std", "target_accuracy_per_seed", "source_accuracy",
-                "wall_seconds", "per_seed"):
+    for key in ("method", "source", "target", "system", "snr_db_source", "snr_db_target", "settings", "select",
+                "grid", "target_accuracy", "target_accuracy_std", "target_accuracy_per_seed", "source_accuracy",
+                "wall_seconds", "candidates"):
         assert key in m, key
     assert m["snr_db_target"] == [-10.0] * 4 and m["snr_db_source"] == [5.0] * 4
-    assert len(m["target_accuracy_per_seed"]) == 2 and 0.0 <= m["target_accuracy"] <= 1.0
-    hist = m["per_seed"][0]["history"]
-    assert len(hist) == 3 and all("loss" in h and "target_accuracy" in h for h in hist)
+    s = m["settings"]
+    assert (s["batch_size"], s["lambda2"], s["eval_draws"], s["epochs"], s["steps_per_epoch"]) == (8, 0.4, 2, 2, "max")
+    assert m["select"] == "im" and len(m["candidates"]) == 4 and sum(c["chosen"] for c in m["candidates"]) == 2
+    assert all("im" in c["scores"] and 0 <= c["target_accuracy"] <= 1 for c in m["candidates"])
+    hist = [c for c in m["candidates"] if c["chosen"]][0]["history"]
+    assert len(hist) == 3 and all("loss" in h for h in hist) and "lmmd_estimate" in hist[-1]
     assert (out / "model.safetensors").is_file() and (out / "config.json").is_file()
+
+
+def test_adapt_cli_preset_paper(builtin_small, tmp_path):
+    out = tmp_path / "p"
+    r = runner.invoke(app, ["adapt", "--method", "dasein-s1", "--preset", "paper", "--select", "none",
+                            "--data", str(builtin_small), "--source", "render", "--target", "webcam", "--out", str(out),
+                            "--backbone", "resnet18", "--weights", "none", "--epochs", "1"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["select"] is None and m["settings"]["lambda_uda"] == 0.1 and m["settings"]["batch_size"] == 16
+    assert m["settings"]["kd_direction"] == "paper" and len(m["candidates"]) == 1
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -122,9 +212,13 @@ def test_adapt_cli_writes_checkpoint_and_metrics(builtin_small, tmp_path):
     (["--snr-target", "abc"], "SNR"),
     (["--target", "mars"], "unknown domain"),
     (["--cr", "1.5"], "CR"),
-    (["--kd-direction", "sideways"], "KD direction"),
     (["--seeds", "0"], "seeds"),
     (["--target", "render"], "same domain"),
+    (["--select", "vibes"], "--select"),
+    (["--grid", "lambda_uda"], "grid"),
+    (["--grid", "color=1,2"], "grid entry"),
+    (["--eval-draws", "0"], "eval draws"),
+    (["--method", "dann", "--select", "im"], "--select"),
 ])
 def test_adapt_cli_bad_input_is_one_line_exit_2(builtin_small, tmp_path, args, needle):
     base = {"--method": "dasein", "--data": str(builtin_small), "--source": "render", "--target": "webcam",
@@ -139,5 +233,12 @@ def test_adapt_cli_bad_input_is_one_line_exit_2(builtin_small, tmp_path, args, n
     assert "Traceback" not in r.output
 
 
+@pytest.mark.parametrize("opt,value", [("--kd-direction", "sideways"), ("--preset", "fast"),
+                                       ("--steps-per-epoch", "min")])
+def test_adapt_cli_refuses_unknown_choices(builtin_small, tmp_path, opt, value):
+    r = runner.invoke(app, ["adapt", "--source", "render", "--target", "webcam", opt, value])
+    assert r.exit_code == 2 and value in r.output and "Traceback" not in r.output
+
+
 def test_registry_has_the_methods():
-    assert {"test-d", "dann", "dasein-s1", "dasein"} <= set(METHODS)
+    assert {"test-d", "dann", "dasein-s1", "dasein", "sc-da"} <= set(METHODS)

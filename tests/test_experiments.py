@@ -48,12 +48,14 @@ def test_parse_tasks():
 def test_table_writes_outputs_and_resumes(builtin_small, tmp_path, monkeypatch):
     out = tmp_path / "table"
     argv = ["experiment", "table", "--data", str(builtin_small), "--out", str(out), "--seeds", "1",
-            "--tasks", "render->webcam", "--channels", "analog", "--methods", "test-d,dann,dasein-s1", *COMMON]
+            "--tasks", "render->webcam", "--channels", "analog", *COMMON]
     r = runner.invoke(app, argv, catch_exceptions=False)
     assert r.exit_code == 0, r.output
     summary = json.loads((out / "table.json").read_text())
     row = summary["channels"]["analog"]["rows"][0]
-    assert row["task"] == "render->webcam" and all(row[m]["n"] == 1 for m in ("test-d", "dann", "dasein-s1"))
+    cols = ("test-d", "dann", "dasein-s1-paper", "dasein-s1-dsan", "dasein-s1-auto", "dasein")
+    assert row["task"] == "render->webcam" and all(row[m]["n"] == 1 for m in cols), row
+    assert "sc-da" not in row  # only with --scda-tasks
     md = (out / "table.md").read_text()
     assert "Avg" in md and "render→webcam" in md
     assert list(out.glob("*.png"))
@@ -63,7 +65,7 @@ def test_table_writes_outputs_and_resumes(builtin_small, tmp_path, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("a finished unit was trained again")
 
-    monkeypatch.setattr(table_mod, "fit", boom)
+    monkeypatch.setattr(table_mod, "run_job", boom)
     r = runner.invoke(app, argv, catch_exceptions=False)
     assert r.exit_code == 0, r.output
 

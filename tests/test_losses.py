@@ -361,3 +361,95 @@ def test_annealed_lr_and_apply():
     assert lrs2 == pytest.approx([1e-3 / 11**0.75, 1e-2 / 11**0.75])
     with pytest.raises(ValueError):
         apply_annealing(opt, [1e-3], 0, 100)
+
+
+# ----------------------------------------------------------------------------- LMMD vs the DSAN reference
+def _dsan_reference_lmmd(source, target, s_label, t_prob, class_num, kernel_mul=2.0, kernel_num=5):
+    """A direct transcription of the DSAN reference semantics (easezyc/deep-transfer-learning,
+    ``DSAN/lmmd.py``: ``guassian_kernel``, ``cal_weight``, ``get_loss``), written independently
+    of the project's code: explicit broadcast distances, per-batch weight matrices from numpy."""
+    import numpy as np
+
+    n = source.shape[0] + target.shape[0]
+    total = torch.cat([source, target], 0)
+    d = ((total.unsqueeze(0) - total.unsqueeze(1)) ** 2).sum(2)
+    bw = d.detach().sum() / (n * n - n) / kernel_mul ** (kernel_num // 2)
+    kernels = sum(torch.exp(-d / (bw * kernel_mul ** i)) for i in range(kernel_num))
+    s_lab = s_label.numpy()
+    s_vec = np.eye(class_num)[s_lab]
+    s_sum = s_vec.sum(0, keepdims=True)
+    s_sum[s_sum == 0] = 100
+    s_vec = s_vec / s_sum
+    t_lab = t_prob.detach().numpy().argmax(1)
+    t_vec = t_prob.detach().numpy().astype(np.float64)
+    t_sum = t_vec.sum(0, keepdims=True)
+    t_sum[t_sum == 0] = 100
+    t_vec = t_vec / t_sum
+    index = sorted(set(s_lab.tolist()) & set(t_lab.tolist()))
+    mask = np.zeros((len(s_lab), class_num))
+    mask[:, index] = 1
+    s_vec, t_vec = s_vec * mask, t_vec * mask
+    if not index:
+        return source.sum() * 0.0
+    w_ss, w_tt, w_st = (torch.from_numpy(a / len(index)) for a in (s_vec @ s_vec.T, t_vec @ t_vec.T, s_vec @ t_vec.T))
+    b = source.shape[0]
+    return (w_ss * kernels[:b, :b] + w_tt * kernels[b:, b:] - 2 * w_st * kernels[:b, b:]).sum()
+
+
+@pytest.mark.parametrize("batch,missing", [(16, False), (16, True), (32, False), (32, True)])
+def test_lmmd_equals_the_dsan_reference_in_value_and_gradient(batch, missing):
+    g = torch.Generator().manual_seed(batch + missing)
+    c = 7
+    zs = torch.randn(batch, 24, generator=g, dtype=torch.float64, requires_grad=True)
+    zt = torch.randn(batch, 24, generator=g, dtype=torch.float64, requires_grad=True)
+    hi = 4 if missing else c  # classes 4..6 absent from the source batch
+    ys = torch.randint(0, hi, (batch,), generator=g)
+    logits = torch.randn(batch, c, generator=g, dtype=torch.float64) * 2
+    if missing:
+        logits[:, 2] -= 10  # class 2 never a target pseudo-label
+    pt = torch.softmax(logits, 1)
+    ours = LMMDLoss(c)(zs, zt, ys, pt)
+    ref = _dsan_reference_lmmd(zs, zt, ys, pt, c)
+    assert abs(float(ours) - float(ref)) < 1e-6
+    g1 = torch.autograd.grad(ours, (zs, zt))
+    g2 = torch.autograd.grad(ref, (zs, zt))
+    for a, b in zip(g1, g2):
+        assert (a - b).abs().max() < 1e-6
+
+
+def test_lmmd_stacked_equals_per_model_and_estimate_is_near_zero_for_one_distribution():
+    g = torch.Generator().manual_seed(3)
+    zs, zt = torch.randn(3, 32, 10, generator=g), torch.randn(3, 32, 10, generator=g)
+    ys = torch.randint(0, 4, (3, 32), generator=g)
+    pt = torch.softmax(torch.randn(3, 32, 4, generator=g), -1)
+    loss = LMMDLoss(4)
+    stacked = loss(zs, zt, ys, pt)
+    est = loss.last_estimate.clone()
+    for m in range(3):
+        assert torch.allclose(stacked[m], loss(zs[m], zt[m], ys[m], pt[m]), atol=1e-6)
+        assert torch.allclose(est[m], loss.last_estimate, atol=1e-6)
+    # same distribution: the V-statistic carries the constant diagonal (~2.7 here), the estimate ~0
+    same = LMMDLoss(4)
+    vals, ests = [], []
+    for s in range(20):
+        gg = torch.Generator().manual_seed(100 + s)
+        a, b = torch.randn(16, 10, generator=gg), torch.randn(16, 10, generator=gg)
+        y = torch.arange(16) % 4
+        p = torch.nn.functional.one_hot(torch.arange(16) % 4, 4).float()
+        vals.append(float(same(a, b, y, p)))
+        ests.append(float(same.last_estimate))
+    assert sum(vals) / 20 > 1.0 and abs(sum(ests) / 20) < 0.1
+    # a shifted target: the estimate grows
+    shifted = LMMDLoss(4)
+    shifted(torch.randn(16, 10, generator=g), torch.randn(16, 10, generator=g) + 2.0, torch.arange(16) % 4,
+            torch.nn.functional.one_hot(torch.arange(16) % 4, 4).float())
+    assert float(shifted.last_estimate) > 0.5
+
+
+def test_kd_stacked_equals_per_model():
+    g = torch.Generator().manual_seed(4)
+    s, t = torch.randn(2, 10, 5, generator=g), torch.randn(2, 10, 5, generator=g) * 3
+    kd = MaskedDistillationLoss(0.6)
+    both = kd(s, t)
+    for m in range(2):
+        assert torch.allclose(both[m], kd(s[m], t[m]), atol=1e-6)

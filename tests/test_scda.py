@@ -102,41 +102,28 @@ def test_scda_is_reproducible_by_seed_and_cached(small_task, tmp_path):
     assert d["predictions"] == a["predictions"] and d["gan_history"] == a["gan_history"]
 
 
-def test_scda_through_the_adapt_harness(builtin_small, tmp_path, monkeypatch):
-    from edge_emulator.adapt import METHODS, run_adapt_job
+def test_scda_through_the_adapt_job(small_task, tmp_path):
+    from edge_emulator.adapt import METHODS, AdaptConfig, AdaptJob, report, run_job
 
     assert "sc-da" in METHODS
-    monkeypatch.setenv("EDGE_EMU_THREADS", "1")  # configure_torch() inside the job
-    m = run_adapt_job(method="sc-da", data=str(builtin_small), source=SRC, target=TGT, out=tmp_path / "run",
-                      backbone="resnet18", weights="none", epochs=2, max_per_class=1, curves=False,
-                      cache_dir=tmp_path / "cache", show_progress=False,
-                      extra_cfg={"extra": {"gan_iters": 2, "gan": TINY_GAN}})
-    assert m["method"] == "sc-da"
-    assert 0.0 <= m["target_accuracy"] <= 1.0
-    assert m["per_seed"][0]["scda"]["gan"]["gan_iters"] == 2
-    assert m["num_scenes"]["target"] == m["per_seed"][0]["scda"]["n_target"] == 6
-
-
-def test_scda_method_in_memory(small_task, tmp_path):
-    from edge_emulator.adapt import AdaptConfig, run_adapt
-
     folder, ex, system, feats = small_task
     ctx = {"folder": folder, "source_domain": SRC, "target_domain": TGT, "max_per_class": 4, "extractor": ex}
-    cfg = AdaptConfig(epochs=2, batch_size=8, extra={"gan_iters": 2, "gan": TINY_GAN})
-    adapted, hist = run_adapt(feats[SRC], feats[TGT], method="sc-da", system_cfg=system.cfg, cfg=cfg,
-                              snr_target=-5.0, context=ctx)
-    assert hist["target_logits"].shape == (len(feats[TGT]), len(folder.classes))
-    assert adapted.cfg.snr_db == [-5.0] * 4
+    cfg = AdaptConfig(epochs=2, batch_size=8, val_fraction=0.0, eval_draws=1,
+                      extra={"gan_iters": 2, "gan": TINY_GAN})
+    res = run_job(AdaptJob("sc-da", system.cfg, cfg, snr_target=[-5.0] * 4), feats[SRC], feats[TGT], context=ctx)
+    c = res.candidates[0]
+    assert c.history["target_logits"].shape == (len(feats[TGT]), len(folder.classes))
+    assert c.system.cfg.snr_db == [-5.0] * 4
+    rows = report(res, feats[SRC], feats[TGT])
+    assert 0.0 <= rows[0]["target_accuracy"] <= 1.0
     # one GAN for several seeds: the second seed finds the first one's translation in the cache
     ctx["cache_dir"] = tmp_path / "cache"
-    keys = []
-    for seed in (0, 1):
-        c = AdaptConfig(epochs=2, batch_size=8, seed=seed, extra={"gan_iters": 2, "gan": TINY_GAN, "gan_seed": 7})
-        _, h = run_adapt(feats[SRC], feats[TGT], method="sc-da", system_cfg=system.cfg, cfg=c, context=ctx)
-        keys.append((h["scda"]["cache_key"], h["scda"]["from_cache"]))
+    cfg.extra["gan_seed"] = 7
+    res = run_job(AdaptJob("sc-da", system.cfg, cfg, seeds=2), feats[SRC], feats[TGT], context=ctx)
+    keys = [(c.history["scda"]["cache_key"], c.history["scda"]["from_cache"]) for c in res.candidates]
     assert keys[0][0] == keys[1][0] and keys[1][1] and not keys[0][1]
     with pytest.raises(ValueError, match="sc-da needs"):
-        run_adapt(feats[SRC], feats[TGT], method="sc-da", system_cfg=system.cfg, cfg=cfg, context={})
+        run_job(AdaptJob("sc-da", system.cfg, cfg), feats[SRC], feats[TGT], context={})
 
 
 def test_an_untrained_generator_leaves_the_features_unchanged(small_task):

@@ -17,6 +17,12 @@ STEPS_PER_EPOCH = ("source", "max")
 #: * ``dsan``: the defaults of the DSAN reference implementation (Zhu et al., TNNLS 2020;
 #:   easezyc/deep-transfer-learning ``DSAN/main.py``: LMMD weight 0.5, batch 32 source + 32 target)
 #:   with 30 epochs of max(n_s, n_t) // 32 steps and every source image used for training.
+#: The defaults of ``edge-emu adapt`` and of the adaptation service (README states the rule):
+#: label-free selection (``--select auto``) over the dsan preset if it meets its accuracy target
+#: on PACS, else the specification itself (``--preset paper``, no selection).
+DEFAULT_PRESET = "dsan"
+DEFAULT_SELECT: str | None = "auto"
+
 PRESETS: dict[str, dict] = {
     "paper": {"lambda_uda": 0.1, "batch_size": 16, "epochs": 100, "steps_per_epoch": "source",
               "val_fraction": 0.1, "kd_direction": "paper"},

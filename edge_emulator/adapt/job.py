@@ -252,11 +252,26 @@ def accuracy_draws(system: nn.Module, data, snr_db: Sequence[float], seed: int, 
     """Mean accuracy over ``draws`` channel-noise draws, and the predictions of the first draw."""
     accs, first = [], None
     for d in range(draws):
-        logits = logits_of(system, data.x, snr_db, seed + 7 * d, device)
+        if getattr(data, "kind", "features") == "features":
+            logits = logits_of(system, data.x, snr_db, seed + 7 * d, device)
+        else:  # images through the (fine-tuned) backbone
+            logits = _view_logits(system, data, snr_db, seed + 7 * d, device)
         pred = logits.argmax(1)
         accs.append(float((pred == data.y).float().mean()))
         first = pred if first is None else first
     return float(np.mean(accs)), first
+
+
+def _view_logits(system: nn.Module, data, snr_db, seed: int, device: str) -> Tensor:
+    from ..training.loop import predict
+
+    old = [float(v) for v in system.channel.snr_db.tolist()]
+    system.set_snr(list(snr_db))
+    try:
+        logits, _ = predict(system.to(device), data, device=device, generator=torch.Generator().manual_seed(seed))
+    finally:
+        system.set_snr(old)
+    return logits
 
 
 def report(result: AdaptResult, source, target) -> list[dict[str, Any]]:

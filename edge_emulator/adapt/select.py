@@ -29,6 +29,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 VALIDATORS = ("im", "snd", "dev", "src-acc")
+#: ``--select auto``: information maximisation, chosen a priori (before any target accuracy was
+#: seen) because it needs no source split, costs one pass, and penalises both uncertain and
+#: collapsed predictions.
+DEFAULT_VALIDATOR = "im"
 NEEDS_SOURCE_VAL = ("dev", "src-acc")
 
 

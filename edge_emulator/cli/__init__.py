@@ -8,14 +8,10 @@ and exit status 2, never a traceback.
 from __future__ import annotations
 
 from ._app import app
-from . import train as _train  # noqa: F401  (registers commands)
-
-for _optional in ("adapt", "experiment", "emulator", "bench"):
-    try:
-        __import__(f"{__name__}.{_optional}")
-    except ModuleNotFoundError as _exc:  # a command module not written yet
-        if _exc.name != f"{__name__}.{_optional}":
-            raise
+from . import adapt as _adapt  # noqa: F401  (each module registers its commands)
+from . import emulator as _emulator  # noqa: F401
+from . import experiment as _experiment  # noqa: F401
+from . import train as _train  # noqa: F401
 
 
 def main() -> None:

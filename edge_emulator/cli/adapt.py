@@ -2,14 +2,62 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
+import numpy as np
 import typer
 
 from ._app import app, console, friendly, print_table, setup_logging
+from .options import (BatchSizeOpt, EpochsOpt, EpsilonOpt, EvalDrawsOpt, FinetuneEpochsOpt, GridOpt, KDOpt,
+                      Lambda1Opt, Lambda2Opt, LambdaUdaOpt, LrOpt, PresetOpt, SelectOpt, StepsOpt, ValFractionOpt,
+                      adapt_settings, resolve_select)
 
 DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image> (e.g. a PACS download); default: the built-in dataset"
+
+
+def _load(data, source, target, *, backbone, weights, seed, cr, channel, bits, snr_s, num_devices, finetune,
+          max_per_class, cache_dir, device):
+    """(folder, source set, target set, SystemConfig, extractor, weights identity) for the job."""
+    from ..config import SystemConfig
+    from ..models.extractor import FEATURE_DIMS
+    from ..pipeline import check_domain, configure_torch, domain_features, domain_views, make_extractor, open_dataset
+
+    configure_torch()
+    folder = open_dataset(data)
+    check_domain(folder, source)
+    check_domain(folder, target)
+    sys_cfg = SystemConfig(num_classes=len(folder.classes), classes=list(folder.classes), num_devices=num_devices,
+                           backbone=backbone, weights=weights, feature_dim=FEATURE_DIMS[backbone], cr=cr,
+                           channel=channel, snr_db=snr_s, bits=bits)
+    ex = make_extractor(backbone, weights, seed=seed)
+    if finetune:
+        sys_cfg.feature_norm = False
+        sets = domain_views(folder, [source, target], sys_cfg, max_per_class)
+    else:
+        sets = domain_features(folder, [source, target], ex, sys_cfg, cache_dir=cache_dir,
+                               max_per_class=max_per_class, device=device)
+    return folder, sets[source], sets[target], sys_cfg, ex
+
+
+def _summary(rows: list[dict], key: str) -> tuple[float, float]:
+    vals = np.asarray([r[key] for r in rows], dtype=np.float64)
+    return float(vals.mean()), float(vals.std(ddof=1)) if len(vals) > 1 else 0.0
+
+
+def _metrics(job, result, rows, *, source, target, data_root, weights_id, seconds) -> dict[str, Any]:
+    kept = [r for r in rows if r["chosen"]] or rows
+    mean, std = _summary(kept, "target_accuracy")
+    smean, sstd = _summary(kept, "source_accuracy")
+    return {"method": job.method, "source": source, "target": target, "data": data_root,
+            "system": job.system.to_dict(), "snr_db_source": list(job.system.snr_db), "snr_db_target": job.target_snr,
+            "weights": weights_id, "settings": job.cfg.to_dict(), "select": job.select, "grid": job.grid,
+            "seeds": sorted({r["seed"] for r in rows}), "target_accuracy": mean, "target_accuracy_std": std,
+            "target_accuracy_per_seed": [r["target_accuracy"] for r in kept], "source_accuracy": smean,
+            "source_accuracy_std": sstd, "train_seconds": result.train_seconds, "wall_seconds": seconds,
+            "reported": "last epoch; target labels used only to score; accuracy = mean over eval_draws noise draws",
+            "candidates": rows}
 
 
 @app.command()
@@ -25,42 +73,87 @@ def adapt(
     channel: str = typer.Option("analog", "--channel", help="analog (AWGN) or digital (q_b-bit ADC + QPSK)"),
     bits: int = typer.Option(2, "--bits", "--qb", help="q_b of the digital link"),
     cr: float = typer.Option(0.1, "--cr", help="Compression rate a_out / a_in, in (0, 1]"),
-    epochs: int = typer.Option(100, "--epochs", help="E, epochs of source training / step 1"),
-    finetune_epochs: Optional[int] = typer.Option(None, "--finetune-epochs", help="E_f of step 2 (default 20 analog, 10 digital)"),
+    preset: PresetOpt = None,
+    select: SelectOpt = None,
+    grid: GridOpt = None,
+    epochs: EpochsOpt = None,
+    finetune_epochs: FinetuneEpochsOpt = None,
+    lambda_uda: LambdaUdaOpt = None,
+    lambda1: Lambda1Opt = None,
+    lambda2: Lambda2Opt = None,
+    epsilon: EpsilonOpt = None,
+    batch_size: BatchSizeOpt = None,
+    steps_per_epoch: StepsOpt = None,
+    val_fraction: ValFractionOpt = None,
+    lr: LrOpt = None,
+    eval_draws: EvalDrawsOpt = None,
+    kd_direction: KDOpt = None,
     seed: int = typer.Option(0, "--seed", help="First seed"),
     seeds: int = typer.Option(1, "--seeds", help="Number of seeds (mean and std reported)"),
     backbone: str = typer.Option("mobilenet_v2", "--backbone", help="E_SRE: mobilenet_v2, resnet18/34/50"),
     weights: str = typer.Option("imagenet", "--weights", help="imagenet | none | PATH"),
     finetune_backbone: bool = typer.Option(False, "--finetune-backbone", help="Train E_SRE end to end on images (GPU job)"),
     max_per_class: Optional[int] = typer.Option(None, "--max-per-class", help="Use only the first N images of each class"),
-    kd_direction: str = typer.Option("hinton", "--kd-direction", help="KD term: hinton (-sum p_tc log p_st) or paper (-sum p_st log p_tc)"),
     cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Feature cache directory"),
     device: str = typer.Option("cpu", "--torch-device", help="cpu or cuda"),
-    no_curves: bool = typer.Option(False, "--no-curves", help="Skip the per-epoch target accuracy curve (reporting only)"),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Adapt to an unlabeled target domain; write a checkpoint and metrics.json (last epoch, never the best)."""
-    from ..adapt import run_adapt_job
-    from ..config import ConfigError
+    from ..adapt import AdaptJob, report, run_job
+    from ..adapt.job import DEFAULT_GRID
+    from ..adapt.select import parse_grid
+    from ..checkpoint import save_checkpoint
+    from ..config import ConfigError, parse_snr, write_json
 
     setup_logging(verbose)
+    t0 = time.perf_counter()
     if device.startswith("cuda"):
         import torch
 
         if not torch.cuda.is_available():
             raise ConfigError("--torch-device cuda requested but no CUDA device is available")
-    m = run_adapt_job(method=method, data=data, source=source, target=target, out=out, snr_source=snr_source,
-                      snr_target=snr_target, channel=channel, bits=bits, cr=cr, epochs=epochs,
-                      finetune_epochs=finetune_epochs, seed=seed, seeds=seeds, backbone=backbone, weights=weights,
-                      finetune_backbone=finetune_backbone, max_per_class=max_per_class, kd_direction=kd_direction,
-                      cache_dir=cache_dir, device=device, curves=not no_curves)
-    rows = [{"seed": r["seed"], "target_accuracy": r["target_accuracy"], "source_accuracy": r["source_accuracy"],
-             "train_s": r["train_seconds"]} for r in m["per_seed"]]
-    if seeds > 1:
-        rows.append({"seed": "mean ± std", "target_accuracy": f"{m['target_accuracy']:.4f} ± {m['target_accuracy_std']:.4f}",
-                     "source_accuracy": f"{m['source_accuracy']:.4f} ± {m['source_accuracy_std']:.4f}",
-                     "train_s": sum(r["train_seconds"] for r in m["per_seed"])})
+    cfg = adapt_settings(preset, device=device, seed=seed, epochs=epochs, finetune_epochs=finetune_epochs,
+                         lambda_uda=lambda_uda, lambda1=lambda1, lambda2=lambda2, epsilon=epsilon,
+                         batch_size=batch_size, steps_per_epoch=steps_per_epoch, val_fraction=val_fraction,
+                         lr_head=lr, eval_draws=eval_draws, kd_direction=kd_direction,
+                         finetune_backbone=finetune_backbone or None)
+    validator = resolve_select(select) if method in ("dasein", "dasein-s1") else None
+    if select not in (None, "none") and method not in ("dasein", "dasein-s1"):
+        raise ConfigError("--select chooses DASEIN's step-1 settings: use it with --method dasein or dasein-s1")
+    g = parse_grid(grid if grid is not None else (DEFAULT_GRID if validator else None))
+    if source == target:
+        raise ConfigError(f"source and target are the same domain ({source!r})")
+    k = 4
+    snr_s = parse_snr(snr_source, k)
+    snr_t = parse_snr(snr_target, k) if snr_target is not None else snr_s
+    folder, src, tgt, sys_cfg, ex = _load(data, source, target, backbone=backbone, weights=weights, seed=seed, cr=cr,
+                                          channel=channel, bits=bits, snr_s=snr_s, num_devices=k,
+                                          finetune=finetune_backbone, max_per_class=max_per_class,
+                                          cache_dir=cache_dir, device=device)
+    job = AdaptJob(method, sys_cfg, cfg, seeds=seeds, snr_target=snr_t, select=validator, grid=g)
+    ctx = {"folder": folder, "source_domain": source, "target_domain": target, "max_per_class": max_per_class,
+           "cache_dir": cache_dir, "extractor": ex if not finetune_backbone else None, "out": out}
+    if finetune_backbone:
+        ctx["extractor"] = ex.module
+    result = run_job(job, src, tgt, context=ctx)
+    rows = report(result, src, tgt)
+    m = _metrics(job, result, rows, source=source, target=target, data_root=str(folder.root),
+                 weights_id=ex.identity, seconds=time.perf_counter() - t0)
+    save_checkpoint(out, result.system.cpu(), train_cfg=cfg, weights_identity=ex.identity, seed=seed,
+                    extra={"method": method, "source": source, "target": target, "data": str(folder.root),
+                           "max_per_class": max_per_class})
+    write_json(Path(out) / "metrics.json", m)
+    _print(m, rows, method, source, target, channel, cr)
+    console.print(f"wall time {m['wall_seconds']:.1f} s; checkpoint and metrics.json in {out}")
+
+
+def _print(m, rows, method, source, target, channel, cr) -> None:
+    table = [{"seed": r["seed"], "candidate": ",".join(f"{k}={v:g}" for k, v in r["params"].items()) or "-",
+              "chosen": "yes" if r["chosen"] else "", "score": r["scores"].get(m["select"], float("nan"))
+              if m["select"] else "", "target_accuracy": r["target_accuracy"], "source_accuracy": r["source_accuracy"]}
+             for r in rows]
     snr_t = ",".join(f"{s:g}" for s in m["snr_db_target"])
     snr_s = ",".join(f"{s:g}" for s in m["snr_db_source"])
-    print_table(f"{method} {source}->{target}, {channel}, CR {cr}, SNR {snr_s} -> {snr_t} dB", rows)
-    console.print(f"wall time {m['wall_seconds']:.1f} s; checkpoint and metrics.json in {out}")
+    print_table(f"{method} {source}->{target}, {channel}, CR {cr}, SNR {snr_s} -> {snr_t} dB", table)
+    console.print(f"target accuracy {100 * m['target_accuracy']:.2f} % ± {100 * m['target_accuracy_std']:.2f} "
+                  f"(seeds {m['seeds']}); source {100 * m['source_accuracy']:.2f} %")

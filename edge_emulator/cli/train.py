@@ -84,19 +84,7 @@ def demo(
     out: Path = typer.Option(Path("runs/demo"), "--out", help="Where the demo writes its results"),
     duration: float = typer.Option(150.0, help="Seconds of live streaming (emulator demo)"),
 ) -> None:
-    """The main job on the built-in data (what `make demo` runs)."""
-    try:
-        from .emulator import run_demo  # the live emulator, once it exists
-    except ImportError:
-        run_demo = None
-    if run_demo is not None:
-        run_demo(out=out, duration=duration)
-        return
-    from ..config import TrainConfig
-    from ..training.run import run_train
+    """The main job on the built-in data (what `make demo` runs): the live emulator, adaptation included."""
+    from .emulator import run_demo
 
-    m = run_train(data=None, source=None, out=out / "source", backbone="resnet18", weights="none",
-                  train_cfg=TrainConfig(epochs=30))
-    rows = [{"domain": m["source"] + " (source)", "accuracy": m["source_accuracy"]}]
-    rows += [{"domain": d, "accuracy": a} for d, a in m["target_accuracy"].items()]
-    print_table("built-in data, resnet18 (random init), CR 0.1, AWGN 5 dB", rows)
+    run_demo(out=out, duration=duration)

@@ -120,6 +120,37 @@ def system_config(classes: list[str], *, backbone: str, weights: str, cr: float,
                         bits=bits)
 
 
+def fit(method: str, system_cfg: SystemConfig, source, target, cfg, snr_target=None):
+    """Train one model (``cfg.seed``) through the adaptation job; returns (system, history, seconds)."""
+    from ..adapt import AdaptJob, run_job
+
+    res = run_job(AdaptJob(method, system_cfg, copy.deepcopy(cfg), seeds=1, snr_target=snr_target), source, target)
+    c = res.candidates[0]
+    return c.system, c.history, res.train_seconds
+
+
+def distil(teacher, source, target, cfg, snr_target):
+    """DASEIN step 2 of one saved step-1 model; returns (student, history rows, seconds)."""
+    from ..adapt.job import _split
+    from ..adapt.methods import Member, step2
+
+    t0 = time.perf_counter()
+    pool, _ = _split(source, cfg.val_fraction, cfg.seed)
+    students, hists = step2([copy.deepcopy(teacher)], source, target, [Member(copy.deepcopy(cfg), pool)],
+                            list(snr_target))
+    return students[0].eval(), hists[0], time.perf_counter() - t0
+
+
+def accuracy_at(system, data, snr_db, seed: int, draws: int = 3) -> tuple[float, np.ndarray]:
+    """Accuracy (0..1, mean over ``draws`` noise draws) and predictions of ``system`` at ``snr_db``."""
+    from ..adapt.job import EVAL_SEED, accuracy_draws
+
+    k = system.cfg.num_devices
+    snr = [float(snr_db)] * k if isinstance(snr_db, (int, float)) else list(snr_db)
+    acc, pred = accuracy_draws(system, data, snr, seed + EVAL_SEED, draws)
+    return acc, pred.numpy()
+
+
 @torch.no_grad()
 def received_features(system, data, snr_db, seed: int, n_max: int = 700) -> tuple[np.ndarray, np.ndarray]:
     """z_hat (flattened [N, K*a_out]) of a class-balanced subsample of ``data`` at ``snr_db`` (for t-SNE)."""

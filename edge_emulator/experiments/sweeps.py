@@ -16,12 +16,11 @@ from typing import Sequence
 import numpy as np
 
 from ..adapt import AdaptConfig
-from ..adapt.methods import step2
 from ..config import ConfigError, write_json
 from ..metrics import confusion_matrix, plot_confusion
 from ..progress import progress_bar
-from .common import (ResultStore, accuracy_at, command_line, fit, load_domains, log_line, machine_info, mean_std,
-                     received_features, split, system_config, thin_history)
+from .common import (ResultStore, accuracy_at, command_line, distil, fit, load_domains, log_line, machine_info,
+                     mean_std, received_features, system_config, thin_history)
 from .table import parse_tasks
 
 SWEEP_SNRS = (-20.0, -15.0, -10.0, -5.0, 0.0, 5.0)
@@ -51,8 +50,7 @@ def _s1_model(store, key, sys_cfg, train, target, cfg, snr_src, out, curves=True
     system = store.load_model(key)
     rec = store.get(key)
     if system is None or rec is None:
-        system, hist, secs = fit("dasein-s1", sys_cfg, train, target, cfg, curves_target=target if curves else None,
-                                 curve_snr=snr_src)
+        system, hist, secs = fit("dasein-s1", sys_cfg, train, target, cfg)
         store.save_model(key, system)
         rec = store.put(key, {"method": "dasein-s1", "seconds": secs, "history": thin_history(hist["epochs"])})
         log_line(out, f"{key}: trained ({secs:.0f} s)")
@@ -63,12 +61,7 @@ def _dasein_point(store, key, teacher, train, target, cfg, snr_t, out, keep=Fals
     rec = store.get(key)
     if rec is not None and not keep:
         return rec, None
-    from ..adapt.run import make_target_evaluator
-
-    ctx = {"evaluate_target": make_target_evaluator(target, snr_t, cfg.seed)} if cfg.eval_every else {}
-    t0 = time.perf_counter()
-    student, hist = step2(copy.deepcopy(teacher), train, target, cfg, snr_t, context=ctx)
-    secs = time.perf_counter() - t0
+    student, hist, secs = distil(teacher, train, target, cfg, snr_t)
     acc, pred = accuracy_at(student, target, snr_t, cfg.seed)
     if rec is None:
         rec = store.put(key, {"target_accuracy": acc, "seconds": secs, "history": thin_history(hist),
@@ -78,7 +71,7 @@ def _dasein_point(store, key, teacher, train, target, cfg, snr_t, out, keep=Fals
 
 
 def run_snr_sweep(*, data: str | None, out: Path, seeds: int = 1, task: str = "photo->art_painting",
-                  epochs: int = 100, finetune_epochs: int | None = None, crs: Sequence[float] = (0.1, 0.25),
+                  epochs: int | None = None, preset: str = "paper", overrides: dict | None = None, finetune_epochs: int | None = None, crs: Sequence[float] = (0.1, 0.25),
                   snrs: Sequence[float] = SWEEP_SNRS, snr_source: float = 5.0, channel: str = "analog",
                   bits: int = 2, kd_directions: Sequence[str] = ("hinton", "paper"),
                   methods: Sequence[str] = ("test-d", "dann", "dasein-s1", "dasein", "ideal"),
@@ -93,25 +86,24 @@ def run_snr_sweep(*, data: str | None, out: Path, seeds: int = 1, task: str = "p
     out = Path(out)
     classes = list(folder.classes)
     snrs = [float(s) for s in snrs]
-    ideal_snrs = [float(s) for s in (snrs if ideal_snrs is None else ideal_snrs)]
+    ideal_snrs = [float(s) for s in ([float("inf")] if ideal_snrs is None else ideal_snrs)]
     target = sets[tgt]
     t_start = time.perf_counter()
     with progress_bar("snr-sweep", seeds * len(crs), show_progress) as bar:
         for s in range(seeds):
-            train, val = split(sets[src], s)
+            train = sets[src]  # the job holds out cfg.val_fraction itself, seeded
             for ci, cr in enumerate(crs):
                 sys_cfg = system_config(classes, backbone=backbone, weights=weights, cr=cr, channel=channel,
                                         bits=bits, snr_db=snr_source)
-                base = AdaptConfig(epochs=epochs, seed=s, device=device, finetune_epochs=finetune_epochs,
-                                   eval_every=1, snr_target=[snr_source] * 4)
+                base = AdaptConfig.from_preset(preset, epochs=epochs, seed=s, device=device,
+                                               finetune_epochs=finetune_epochs, **(overrides or {}))
                 pre = f"snr/{channel}/cr{_fmt(cr)}"
                 for m in ("test-d", "dann"):
                     if m not in methods:
                         continue
                     key = f"{pre}/{m}/seed{s}"
                     if store.get(key) is None:
-                        system, hist, secs = fit(m, sys_cfg, train, target, copy.deepcopy(base),
-                                                 curves_target=target, curve_snr=[snr_source] * 4)
+                        system, hist, secs = fit(m, sys_cfg, train, target, copy.deepcopy(base))
                         accs = {_fmt(v): accuracy_at(system, target, v, s)[0] for v in snrs}
                         store.put(key, {"method": m, "cr": cr, "seed": s, "seconds": secs, "accuracy": accs,
                                         "history": thin_history(hist["epochs"])})
@@ -128,7 +120,6 @@ def run_snr_sweep(*, data: str | None, out: Path, seeds: int = 1, task: str = "p
                             for v in snrs:
                                 cfg = copy.deepcopy(base)
                                 cfg.kd_direction = d
-                                cfg.eval_every = 1
                                 _dasein_point(store, f"{pre}/dasein-{d}/snr{_fmt(v)}/seed{s}", teacher, train,
                                               target, cfg, [v] * 4, out)
                 done = s * len(crs) + ci + 1
@@ -139,8 +130,8 @@ def run_snr_sweep(*, data: str | None, out: Path, seeds: int = 1, task: str = "p
                     if store.get(key) is None:
                         sys_cfg = system_config(classes, backbone=backbone, weights=weights, cr=1.0, channel=channel,
                                                 bits=bits, snr_db=v)
-                        cfg = AdaptConfig(epochs=epochs, seed=s, device=device, eval_every=0, snr_target=[v] * 4)
-                        system, hist, secs = fit("dasein-s1", sys_cfg, train, target, cfg)
+                        cfg = copy.deepcopy(base)
+                        system, hist, secs = fit("test-d", sys_cfg, train, target, cfg, snr_target=[v] * 4)
                         acc = accuracy_at(system, target, v, s)[0]
                         store.put(key, {"method": "ideal", "cr": 1.0, "snr": v, "seed": s, "seconds": secs,
                                         "target_accuracy": acc, "history": thin_history(hist["epochs"])})
@@ -148,7 +139,8 @@ def run_snr_sweep(*, data: str | None, out: Path, seeds: int = 1, task: str = "p
     summary = summarize_snr_sweep(out, src=src, tgt=tgt, classes=classes, sets=sets, seeds=seeds, crs=crs, snrs=snrs,
                                   ideal_snrs=ideal_snrs, channel=channel, kd_directions=kd_directions,
                                   settings={"task": f"{src}->{tgt}", "snr_db_source": snr_source, "channel": channel,
-                                            "bits": bits, "epochs": epochs, "seeds": seeds, "backbone": backbone,
+                                            "bits": bits, "epochs": base.epochs, "seeds": seeds, "backbone": backbone,
+                                            "preset": preset, "overrides": overrides or {},
                                             "weights": weights_id, "crs": list(crs), "snrs": snrs,
                                             "finetune_epochs": AdaptConfig(finetune_epochs=finetune_epochs).e_f(channel)})
     summary["wall_seconds_this_run"] = time.perf_counter() - t_start
@@ -187,8 +179,8 @@ def summarize_snr_sweep(out, *, src, tgt, classes, sets, seeds, crs, snrs, ideal
             name = "dasein" if d == "hinton" else "dasein-paper"
             table[name] = {v: [r["target_accuracy"] for k in range(seeds)
                                if (r := store.get(f"{pre}/dasein-{d}/snr{_fmt(v)}/seed{k}"))] for v in snrs}
-        if ideal:
-            table["ideal"] = {v: ideal.get(v, []) for v in snrs}
+        if ideal:  # CR 1 trained and tested without noise (+inf dB): one reference for every SNR
+            table["ideal"] = {v: ideal.get(v, ideal.get(float("inf"), [])) for v in snrs}
         for m, per in table.items():
             xs = [v for v in snrs if per.get(v)]
             if xs:
@@ -229,8 +221,9 @@ def summarize_snr_sweep(out, *, src, tgt, classes, sets, seeds, crs, snrs, ideal
                        out / f"confusion-dasein-s1-cr{_fmt(cr0)}-snr{_fmt(v)}.png",
                        title=f"DASEIN-S1 {src}→{tgt} at {v:g} dB: {acc:.1%}")
         # the student again (deterministic: same seed) for its features
-        train, _ = split(sets[src], 0)
-        cfg = AdaptConfig(epochs=settings["epochs"], seed=0, finetune_epochs=settings["finetune_epochs"], eval_every=0)
+        train = sets[src]
+        cfg = AdaptConfig.from_preset(settings.get("preset", "paper"), epochs=settings["epochs"], seed=0,
+                                      finetune_epochs=settings["finetune_epochs"], **settings.get("overrides", {}))
         _, student = _dasein_point(store, f"{pre}/dasein-hinton/snr{_fmt(v)}/seed0", teacher, train, sets[tgt], cfg,
                                    [v] * 4, out, keep=True)
         emb = {}
@@ -245,7 +238,8 @@ def summarize_snr_sweep(out, *, src, tgt, classes, sets, seeds, crs, snrs, ideal
 
 
 def _tradeoff(kind: str, *, data, out, task, values, snrs, seeds, epochs, finetune_epochs, snr_source, channel,
-              bits, cr, kd_direction, backbone, weights, cache_dir, max_per_class, device, show_progress) -> dict:
+              bits, cr, kd_direction, backbone, weights, cache_dir, max_per_class, device, show_progress,
+              preset: str = "paper", overrides: dict | None = None) -> dict:
     from .plots import plot_lines
 
     folder, sets, weights_id, src, tgt, store = _setup(data, out, task, backbone, weights, cache_dir, max_per_class,
@@ -257,14 +251,15 @@ def _tradeoff(kind: str, *, data, out, task, values, snrs, seeds, epochs, finetu
     t_start = time.perf_counter()
     with progress_bar(kind, seeds * len(values), show_progress) as bar:
         for s in range(seeds):
-            train, _ = split(sets[src], s)
+            train = sets[src]
             for i, val in enumerate(values):
                 c, b = (float(val), bits) if kind == "cr-sweep" else (cr, int(val))
                 ch = channel if kind == "cr-sweep" else "digital"
                 sys_cfg = system_config(classes, backbone=backbone, weights=weights, cr=c, channel=ch, bits=b,
                                         snr_db=snr_source)
-                base = AdaptConfig(epochs=epochs, seed=s, device=device, finetune_epochs=finetune_epochs, eval_every=0,
-                                   kd_direction=kd_direction, snr_target=[snr_source] * 4)
+                base = AdaptConfig.from_preset(preset, epochs=epochs, seed=s, device=device,
+                                               finetune_epochs=finetune_epochs, kd_direction=kd_direction,
+                                               **(overrides or {}))
                 pre = f"{kind}/{ch}/cr{_fmt(c)}/qb{b}"
                 teacher, rec = _s1_model(store, f"{pre}/dasein-s1/seed{s}", sys_cfg, train, target,
                                          copy.deepcopy(base), [snr_source] * 4, out, curves=False)
@@ -280,7 +275,7 @@ def _tradeoff(kind: str, *, data, out, task, values, snrs, seeds, epochs, finetu
     # summary
     res: dict = {"experiment": kind, "command": command_line(), "machine": machine_info(),
                  "settings": {"task": f"{src}->{tgt}", "values": list(values), "snrs": snrs, "seeds": seeds,
-                              "epochs": epochs, "snr_db_source": snr_source, "channel": channel if kind == "cr-sweep" else "digital",
+                              "epochs": epochs, "preset": preset, "overrides": overrides or {}, "snr_db_source": snr_source, "channel": channel if kind == "cr-sweep" else "digital",
                               "bits": bits, "cr": cr, "kd_direction": kd_direction, "backbone": backbone,
                               "weights": weights_id},
                  "dasein": {}, "dasein-s1": {}}
@@ -325,26 +320,28 @@ def _tradeoff(kind: str, *, data, out, task, values, snrs, seeds, epochs, finetu
 
 
 def run_cr_sweep(*, data, out, task="photo->art_painting", crs=(0.05, 0.1, 0.25, 0.55, 1.0), snrs=(-20.0, -10.0, 5.0),
-                 seeds=1, epochs=100, finetune_epochs=None, snr_source=5.0, channel="analog", bits=2,
-                 kd_direction="hinton", backbone="mobilenet_v2", weights="imagenet", cache_dir=None,
-                 max_per_class=None, device="cpu", show_progress=None) -> dict:
+                 seeds=1, epochs=None, finetune_epochs=None, snr_source=5.0, channel="analog", bits=2,
+                 kd_direction=None, backbone="mobilenet_v2", weights="imagenet", cache_dir=None,
+                 max_per_class=None, device="cpu", show_progress=None, preset="paper", overrides=None) -> dict:
     for c in crs:
         if not 0 < float(c) <= 1:
             raise ConfigError(f"CR must be in (0, 1], got {c}")
     return _tradeoff("cr-sweep", data=data, out=out, task=task, values=list(crs), snrs=snrs, seeds=seeds, epochs=epochs,
                      finetune_epochs=finetune_epochs, snr_source=snr_source, channel=channel, bits=bits, cr=0.1,
                      kd_direction=kd_direction, backbone=backbone, weights=weights, cache_dir=cache_dir,
-                     max_per_class=max_per_class, device=device, show_progress=show_progress)
+                     max_per_class=max_per_class, device=device, show_progress=show_progress, preset=preset,
+                     overrides=overrides)
 
 
 def run_bits_sweep(*, data, out, task="photo->art_painting", bits_list=(1, 2, 3, 4, 5, 6, 7, 8),
-                   snrs=(-18.0, -10.0, 5.0), seeds=1, epochs=100, finetune_epochs=None, snr_source=5.0, cr=0.1,
-                   kd_direction="hinton", backbone="mobilenet_v2", weights="imagenet", cache_dir=None,
-                   max_per_class=None, device="cpu", show_progress=None) -> dict:
+                   snrs=(-18.0, -10.0, 5.0), seeds=1, epochs=None, finetune_epochs=None, snr_source=5.0, cr=0.1,
+                   kd_direction=None, backbone="mobilenet_v2", weights="imagenet", cache_dir=None,
+                   max_per_class=None, device="cpu", show_progress=None, preset="paper", overrides=None) -> dict:
     for b in bits_list:
         if int(b) < 1:
             raise ConfigError(f"q_b must be >= 1, got {b}")
     return _tradeoff("bits-sweep", data=data, out=out, task=task, values=[int(b) for b in bits_list], snrs=snrs,
                      seeds=seeds, epochs=epochs, finetune_epochs=finetune_epochs, snr_source=snr_source,
                      channel="digital", bits=2, cr=cr, kd_direction=kd_direction, backbone=backbone, weights=weights,
-                     cache_dir=cache_dir, max_per_class=max_per_class, device=device, show_progress=show_progress)
+                     cache_dir=cache_dir, max_per_class=max_per_class, device=device, show_progress=show_progress,
+                     preset=preset, overrides=overrides)

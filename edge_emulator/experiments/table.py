@@ -121,8 +121,8 @@ def run_table(*, data: str | None, out: Path, seeds: int = 3, tasks: Sequence[st
                                             max_per_class=max_per_class, device=device, show_progress=show_progress)
     extractor = getattr(load_domains, "last_extractor", None)
     classes = list(folder.classes)
-    units = list(dict.fromkeys(UNIT_OF[c] for c in columns))
-    plan = [(ch, s, t, u) for ch in channels for (s, t) in task_list for u in units
+    units = [u for u in ("auto", "dann", "paper", "sc-da") if u in {UNIT_OF[c] for c in columns}]
+    plan = [(ch, s, t, u) for ch in channels for u in units for (s, t) in task_list  # the paper's method first
             if u != "sc-da" or (s, t) in scda_list]
     t_start = time.perf_counter()
     with progress_bar("table", len(plan), show_progress) as bar:
