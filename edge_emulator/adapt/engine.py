@@ -118,7 +118,8 @@ def train_stacked(heads: StackedHeads, source, target: UnlabeledSet, *, pools: S
     groups = [{"params": params, "lr": schedule.lr}]
     if extractor is not None:
         groups.append({"params": list(extractor.parameters()), "lr": schedule.lr_backbone})
-    opt = torch.optim.SGD(groups, lr=schedule.lr, momentum=schedule.momentum, weight_decay=schedule.weight_decay)
+    opt = torch.optim.SGD(groups, lr=schedule.lr, momentum=schedule.momentum, weight_decay=schedule.weight_decay,
+                          fused=device == "cpu" or None)  # the fused kernel: same update, half the optimiser time
     base_lrs = [g["lr"] for g in groups]
     nv = noise_power(snr_db).to(device)
     bs = schedule.batch_size
@@ -128,7 +129,7 @@ def train_stacked(heads: StackedHeads, source, target: UnlabeledSet, *, pools: S
     tgt_streams = [IndexStream(torch.arange(len(target)), s + 7919) for s in seeds]
     noise_gens = [torch.Generator().manual_seed(int(s) + 104729) for s in seeds]
     histories: list[list[dict]] = [[] for _ in range(m)]
-    src_x = source.x if extractor is None else None
+    src_x, tgt_x = (heads.prepare(source.x), heads.prepare(target.x)) if extractor is None else (None, None)
     for e in range(schedule.epochs):
         for g, b in zip(opt.param_groups, base_lrs):
             g["lr"] = annealed_lr(b, e, schedule.epochs)
@@ -145,11 +146,11 @@ def train_stacked(heads: StackedHeads, source, target: UnlabeledSet, *, pools: S
         for t in range(steps):
             y_s = source.y[idx_s[t]].to(device)
             if extractor is None:
-                x_s, x_t = src_x[idx_s[t]].to(device), target.x[idx_t[t]].to(device)
+                x_s, x_t = src_x[idx_s[t]].to(device), tgt_x[idx_t[t]].to(device)
             else:
                 x_s = _extract(extractor, source.batch(idx_s[t, 0])[0].to(device))
                 x_t = _extract(extractor, target.batch(idx_t[t, 0]).to(device))
-            logits, z_hat = heads(torch.cat([x_s, x_t], 1), nv, noise_gens)
+            logits, z_hat = heads(torch.cat([x_s, x_t], 1), nv, noise_gens, prepared=extractor is None)
             step = Step(e, logits[:, :bs], logits[:, bs:], z_hat[:, :bs], z_hat[:, bs:], y_s, x_t)
             loss, parts = loss_fn(step)
             opt.zero_grad(set_to_none=True)

@@ -111,12 +111,19 @@ class StackedHeads(nn.Module):
             self.hidden.write_back(m, s.decoder.net[0])
             self.out.write_back(m, s.decoder.net[2])
 
-    def encode(self, f: Tensor) -> Tensor:
-        """Features ``[M, B, K, a_in]`` -> channel inputs ``z [M, B, K, a_out]`` (eq. 2)."""
+    def prepare(self, f: Tensor) -> Tensor:
+        """What the compressors' ReLU sees, computed once for a whole cached set when it does not
+        depend on the model (no per-model standardisation): ReLU(f) of eq. 2."""
+        return f if self.norm_enabled else torch.relu(f)
+
+    def encode(self, f: Tensor, prepared: bool = False) -> Tensor:
+        """Features ``[M, B, K, a_in]`` -> channel inputs ``z [M, B, K, a_out]`` (eq. 2).
+
+        ``prepared``: ``f`` already went through :meth:`prepare`."""
         m, b, k, a = f.shape
         if self.norm_enabled:
             f = (f - self.f_mean.unsqueeze(1)) / self.f_std.unsqueeze(1)
-        h = torch.relu(f).transpose(1, 2).reshape(m * k, b, a)
+        h = (f if prepared and not self.norm_enabled else torch.relu(f)).transpose(1, 2).reshape(m * k, b, a)
         z = self.compress(h).view(m, k, b, self.a_out).transpose(1, 2)
         z = normalize_power(z)
         return torch.tanh(z) if self.digital else z
@@ -136,8 +143,9 @@ class StackedHeads(nn.Module):
         """``[M, B, K, a_out]`` -> logits ``[M, B, C]`` (eq. 4)."""
         return self.out(torch.relu(self.hidden(z_hat.flatten(2))))
 
-    def forward(self, f: Tensor, noise_var: Tensor, generators: Sequence[torch.Generator]) -> tuple[Tensor, Tensor]:
-        z_hat = self.link(self.encode(f), noise_var, generators)
+    def forward(self, f: Tensor, noise_var: Tensor, generators: Sequence[torch.Generator],
+                prepared: bool = False) -> tuple[Tensor, Tensor]:
+        z_hat = self.link(self.encode(f, prepared), noise_var, generators)
         return self.decode(z_hat), z_hat
 
 

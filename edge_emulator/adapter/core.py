@@ -35,6 +35,7 @@ import json
 import logging
 import math
 import os
+import secrets
 import threading
 import time
 from pathlib import Path
@@ -46,6 +47,7 @@ import torch
 from ..cache import FeatureSet
 from ..emulator.clock import ClockVote, FrameWindow
 from ..emulator.common import FrameClock, commit_signature, write_json_atomic
+from ..emulator.versioning import base_digest
 from ..models import EdgeInferenceSystem
 from ..transport import WireError, decode, device_party, encode, pack_bundle
 from .store import LEGACY_FILE, OFFERS_FILE, OfferStore, StoreFull, StoreWriteError
@@ -74,8 +76,11 @@ class AdapterCore:
                  adapt_after: int = 200, snr_target: list[float] | None = None, adapt_kw: dict | None = None,
                  fsync: bool = True, clock: FrameClock | None = None, frame_window_s: float = 30.0,
                  max_samples: int | None = None, max_incomplete: int = 1024,
-                 incomplete_max_age_s: float = 120.0) -> None:
+                 incomplete_max_age_s: float = 120.0, system_id: str = "default") -> None:
         self.system = system
+        # what every bundle and commit is bound to: this deployment's system id and base checkpoint
+        self.system_id = system_id
+        self.base = base_digest(system)
         self.cfg = system.cfg
         self.K, self.a_in = self.cfg.num_devices, self.cfg.feature_dim
         self.source = source
@@ -290,20 +295,23 @@ class AdapterCore:
         """Sign and persist the bundles of the next version; returns it."""
         v = self.st["published"] + 1
         meta = {"snr_target": hist.get("snr_target"), "n_target": hist.get("n_target")}
+        rollout_id = secrets.token_hex(8)
+        bind = {"system": self.system_id, "base": self.base, "rollout": rollout_id}
         parties: dict[str, bytes] = {}
         from ..device.core import device_state
 
         for k in range(self.K):
             state = device_state(new, k)
-            parties[device_party(k)] = pack_bundle(state, version=v, party=device_party(k), key=self.key, meta=meta)
+            parties[device_party(k)] = pack_bundle(state, version=v, party=device_party(k), key=self.key, meta=meta,
+                                                   **bind)
         dec = {n: t.detach().cpu().contiguous() for n, t in new.decoder.state_dict().items()}
-        parties["server"] = pack_bundle(dec, version=v, party="server", key=self.key, meta=meta)
+        parties["server"] = pack_bundle(dec, version=v, party="server", key=self.key, meta=meta, **bind)
         sha = {}
         for party, blob in parties.items():
             _write_bytes_atomic(self.state_dir / "rollout" / f"v{v}" / _party_file(party), blob)
             sha[party] = json.loads(decode(blob, "weights")["header"])["sha256"]
         self.st["published"] = v
-        self.st["rollouts"][v] = {"sha256": sha, "trained_at": time.time(), "switch_frame": None,
+        self.st["rollouts"][v] = {"sha256": sha, "rollout_id": rollout_id, "trained_at": time.time(), "switch_frame": None,
                                   "history": {k: hist[k] for k in ("seconds", "implementation", "snr_target",
                                                                    "snr_target_source", "n_target") if k in hist}}
         self.set_state("rolling_out")
@@ -331,8 +339,9 @@ class AdapterCore:
         if not r or r.get("switch_frame") is None:
             return None
         sha = dict(r["sha256"])
-        return encode("commit", version=v, switch_frame=int(r["switch_frame"]), sha256=sha, t=time.time(),
-                      sig=commit_signature(self.key, v, int(r["switch_frame"]), sha))
+        bind = {"system": self.system_id, "base": self.base, "rollout": r.get("rollout_id")}
+        return encode("commit", version=v, switch_frame=int(r["switch_frame"]), sha256=sha, t=time.time(), **bind,
+                      sig=commit_signature(self.key, v, int(r["switch_frame"]), sha, **bind))
 
     def finish(self, v: int, switched_at: float, unconfirmed: list[str] | None = None) -> None:
         r = self.st["rollouts"][v]

@@ -113,6 +113,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
     source = _source_features(system, meta, o.data)
     system.extractor = None
     core = AdapterCore(system, source, o.state_dir, key=key, rejects=rt.rejects, adapt_after=o.adapt_after,
+                       system_id=o.system,
                        snr_target=o.snr_target, fsync=o.fsync,
                        clock=FrameClock(o.fps, o.t0) if o.fps is not None else None, frame_window_s=o.frame_window_s,
                        adapt_kw={"epochs": o.epochs, "finetune_epochs": o.finetune_epochs,

@@ -16,6 +16,8 @@ ZENOH_CONFIG_HELP = "Extra Zenoh settings (a json5 config file, e.g. mutual TLS 
 KEY_HELP = "Weight-signing key (hex:<hex> | text:<text> | bare); default: $EDGE_EMU_KEY"
 CLOCK_FPS_HELP = "The devices' frame clock: frames per second (with --t0); default: the clock a majority of the devices announce"
 CLOCK_T0_HELP = "The devices' frame clock: unix time of frame 0 (with --fps)"
+STATE_FILE_HELP = ("Persist the highest model version this process accepted here (fsynced): after a restart it "
+                   "refuses older (replayed) bundles and commits")
 FRAME_WINDOW_HELP = "Refuse frame ids more than this many seconds from the frame clock (implausible_frame)"
 
 
@@ -90,6 +92,7 @@ def device(
     key: Optional[str] = typer.Option(None, "--key", help=KEY_HELP),
     insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write this process's counters to a JSON file"),
+    state_file: Optional[Path] = typer.Option(None, "--state-file", help=STATE_FILE_HELP),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZENOH_CONFIG_HELP),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
@@ -105,7 +108,8 @@ def device(
                                  data=data, domain=domain, max_per_class=max_per_class,
                                  builtin_per_class=builtin_per_class, fps=fps, t0=t0, snr=snr,
                                  offer_every=offer_every, seed=seed, parent_pid=parent_pid, stats=stats,
-                                 wait_peers=wait_peers, duration=duration, insecure_dev_key=insecure_dev_key))
+                                 wait_peers=wait_peers, duration=duration, insecure_dev_key=insecure_dev_key,
+                                 state_file=state_file))
     except _errors() as exc:
         raise ValueError(str(exc)) from None
 
@@ -123,6 +127,7 @@ def server(
     key: Optional[str] = typer.Option(None, "--key", help=KEY_HELP),
     insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write this process's counters to a JSON file"),
+    state_file: Optional[Path] = typer.Option(None, "--state-file", help=STATE_FILE_HELP),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZENOH_CONFIG_HELP),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
@@ -136,7 +141,8 @@ def server(
     try:
         run_server(ServerOptions(checkpoint=checkpoint, connect=list(connect), system=system, key=key,
                                  deadline_ms=deadline_ms, parent_pid=parent_pid, stats=stats,
-                                 insecure_dev_key=insecure_dev_key, fps=fps, t0=t0, frame_window_s=frame_window))
+                                 insecure_dev_key=insecure_dev_key, fps=fps, t0=t0, frame_window_s=frame_window,
+                                 state_file=state_file))
     except _errors() as exc:
         raise ValueError(str(exc)) from None
 

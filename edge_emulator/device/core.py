@@ -24,7 +24,7 @@ import torch
 from ..models import EdgeInferenceSystem
 from ..models.extractor import preprocess
 from ..transport import device_party, encode
-from ..emulator.versioning import VersionManager
+from ..emulator.versioning import VersionManager, base_digest
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +44,8 @@ def device_state(system: EdgeInferenceSystem, k: int) -> dict[str, torch.Tensor]
 
 class DeviceCore:
     def __init__(self, system: EdgeInferenceSystem, k: int, *, key: bytes, rejects, snr_db: float | None = None,
-                 offer_every: int = 0, seed: int = 0) -> None:
+                 offer_every: int = 0, seed: int = 0, system_id: str | None = None, base: str | None = None,
+                 state_path=None) -> None:
         if system.extractor is None:
             raise ValueError("a device needs the backbone (load the checkpoint with its extractor)")
         if not 0 <= k < system.cfg.num_devices:
@@ -62,8 +63,12 @@ class DeviceCore:
         self.mean = system.normalizer.mean[k].detach().clone()
         self.std = system.normalizer.std[k].detach().clone()
         state = device_state(system, k)
+        if system_id is not None and base is None:
+            base = base_digest(system)
+        # bound to its deployment (system id, base checkpoint) when given one; persists what it accepted
         self.vm = VersionManager(device_party(k), key, {n: tuple(t.shape) for n, t in state.items()}, rejects,
-                                 initial_state=state, on_activate=self._load)
+                                 initial_state=state, on_activate=self._load, system=system_id,
+                                 base=base if system_id is not None else None, state_path=state_path)
         self.frames = 0
         self.offers = 0
         self.last_frame: int | None = None

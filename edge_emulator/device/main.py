@@ -44,6 +44,7 @@ class DeviceOptions:
     max_lag: float = 2.0
     duration: float | None = None
     insecure_dev_key: bool = False
+    state_file: Path | None = None  # the highest version accepted, persisted (replays refused after a restart)
 
 
 def default_target(folder, source: str | None) -> str:
@@ -73,7 +74,7 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
                           num_views=system.cfg.num_devices, image_size=system.cfg.image_size,
                           view_size=system.cfg.view_size)
     core = DeviceCore(system, o.index, key=key, rejects=rt.rejects, snr_db=o.snr, offer_every=o.offer_every,
-                      seed=o.seed)
+                      seed=o.seed, system_id=o.system, state_path=o.state_file)
     clock = FrameClock(o.fps, o.t0)
     sent = FrameRanges()
     counters = {"frames_sent": 0, "offers_sent": 0, "skipped": 0, "unreadable": 0}

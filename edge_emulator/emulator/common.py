@@ -12,7 +12,10 @@
   captured at ``t0 + n / fps`` (unix time; hosts need synchronised clocks, e.g. NTP), so every
   device numbers the same scene with the same id without talking to the others, and a device
   that restarts rejoins at the current frame.
-* :func:`commit_signature`: the rollout commit is signed like the weight bundles (HMAC-SHA256).
+* :func:`commit_signature`: the rollout commit is signed like the weight bundles (HMAC-SHA256),
+  over its version, switch frame, bundle digests and, when given, the system id, the base
+  checkpoint's digest and the rollout id (:func:`check_commit` refuses a commit of another
+  system or base: ``wrong_system`` / ``wrong_base``).
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ register_schema("status", {
     "info": Opt(dict, {}),
 })
 # the commit's signature (HMAC over its canonical JSON), a field the base schema lets through
-register_schema("commit", {"sig": Opt(bytes)})
+register_schema("commit", {"sig": Opt(bytes), "system": Opt(str), "base": Opt(str), "rollout": Opt(str)})
 register_schema("prediction", {"transport_ms": Opt(float), "mismatched": Opt(bool)})
 
 ROLE_ORDER = ("router", "server", "adapter", "device")
@@ -88,26 +91,34 @@ def rollout_all(ks: KeySpace) -> str:
 
 
 # --------------------------------------------------------------------------- signing
-def _commit_doc(version: int, switch_frame: int, sha256: dict[str, str]) -> bytes:
-    return json.dumps({"version": version, "switch_frame": switch_frame, "sha256": sha256},
-                      sort_keys=True, separators=(",", ":")).encode()
+def _commit_doc(version: int, switch_frame: int, sha256: dict[str, str], context: dict[str, str | None]) -> bytes:
+    doc = {"version": version, "switch_frame": switch_frame, "sha256": sha256}
+    doc.update({k: v for k, v in context.items() if v is not None})
+    return json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
 
 
-def commit_signature(key: bytes, version: int, switch_frame: int, sha256: dict[str, str]) -> bytes:
-    return hmac.new(key, b"edge-emulator/commit/v1\x00" + _commit_doc(version, switch_frame, sha256),
-                    hashlib.sha256).digest()
+def commit_signature(key: bytes, version: int, switch_frame: int, sha256: dict[str, str], *,
+                     system: str | None = None, base: str | None = None, rollout: str | None = None) -> bytes:
+    doc = _commit_doc(version, switch_frame, sha256, {"system": system, "base": base, "rollout": rollout})
+    return hmac.new(key, b"edge-emulator/commit/v1\x00" + doc, hashlib.sha256).digest()
 
 
-def check_commit(msg: dict[str, Any], key: bytes) -> None:
-    """Raise WireError unless the decoded commit carries a valid signature."""
+def check_commit(msg: dict[str, Any], key: bytes, *, system: str | None = None, base: str | None = None) -> None:
+    """Raise WireError unless the decoded commit carries a valid signature (and, when given,
+    names this ``system`` id and ``base`` checkpoint digest)."""
     sig = msg.get("sig")
     if not isinstance(sig, (bytes, bytearray)):
         raise WireError("no_signature", "commit is not signed")
     if msg["version"] < 0 or msg["switch_frame"] < 0:
         raise WireError("bad_commit", "negative version or switch frame")
-    good = commit_signature(key, msg["version"], msg["switch_frame"], dict(msg["sha256"]))
+    good = commit_signature(key, msg["version"], msg["switch_frame"], dict(msg["sha256"]), system=msg.get("system"),
+                            base=msg.get("base"), rollout=msg.get("rollout"))
     if not hmac.compare_digest(good, bytes(sig)):
         raise WireError("bad_signature", "commit HMAC mismatch: wrong key or tampered commit")
+    if system is not None and msg.get("system") != system:
+        raise WireError("wrong_system", f"commit is for system {msg.get('system')!r:.40}, this is {system!r}")
+    if base is not None and msg.get("base") != base:
+        raise WireError("wrong_base", "commit was made for another base checkpoint")
 
 
 def finite(x: float, what: str) -> float:
@@ -192,12 +203,30 @@ class FrameRanges:
 
 
 # --------------------------------------------------------------------------- runtime
-def write_json_atomic(path: Path, obj: Any) -> None:
+def fsync_dir(path: Path) -> None:
+    """fsync a directory (a rename or a new file in it is durable only after this)."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_json_atomic(path: Path, obj: Any, *, fsync: bool = False) -> None:
+    """Write ``obj`` as JSON to a temporary file and rename it over ``path``. ``fsync``: the
+    file's data before the rename and the directory after it (a crash or power loss leaves
+    the old or the new file, complete, never an empty or torn one)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    with open(tmp, "w") as fh:
+        fh.write(json.dumps(obj, indent=1, default=str))
+        if fsync:
+            fh.flush()
+            os.fsync(fh.fileno())
     os.replace(tmp, path)
+    if fsync:
+        fsync_dir(path.parent)
 
 
 class ProcessRuntime:

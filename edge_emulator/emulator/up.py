@@ -185,7 +185,8 @@ def run_up(o: UpOptions, say=print) -> dict[str, Any]:
     out = Path(o.out)
     out.mkdir(parents=True, exist_ok=True)
     logs, stats_dir, state_dir = out / "logs", out / "stats", out / "adapter-state"
-    for d in (logs, stats_dir, state_dir):  # a new run starts fresh
+    party_dir = out / "party-state"  # the version each device / the server accepted (replays refused)
+    for d in (logs, stats_dir, state_dir, party_dir):  # a new run starts fresh
         shutil.rmtree(d, ignore_errors=True)
         d.mkdir(parents=True)
 
@@ -232,7 +233,8 @@ def run_up(o: UpOptions, say=print) -> dict[str, Any]:
         session = open_session(ZenohConfig(connect=[ep]))
         monitor = Monitor(session, ks, K, o.window)
         spawn("server", ["server", "--checkpoint", str(ckpt), "--deadline-ms", str(o.deadline_ms),
-                         "--stats", str(stats_dir / "server.json"), *common])
+                         "--stats", str(stats_dir / "server.json"), "--state-file", str(party_dir / "server.json"),
+                         *common])
         ad_args = ["adapter", "--checkpoint", str(ckpt), "--state-dir", str(state_dir),
                    "--adapt-after", str(o.adapt_after), "--epochs", str(o.adapt_epochs),
                    "--finetune-epochs", str(o.finetune_epochs), "--seed", str(o.seed),
@@ -243,7 +245,8 @@ def run_up(o: UpOptions, say=print) -> dict[str, Any]:
         for k in range(K):
             args = ["device", "--checkpoint", str(ckpt), "--index", str(k), "--fps", str(o.fps), "--t0", str(t0),
                     "--snr", f"{link_snr[k]:g}", "--offer-every", str(o.offer_every), "--seed", str(o.seed),
-                    "--stats", str(stats_dir / f"device-{k}.json"), *data_args, *common]
+                    "--stats", str(stats_dir / f"device-{k}.json"), "--state-file", str(party_dir / f"device-{k}.json"),
+                    *data_args, *common]
             if o.target:
                 args += ["--domain", o.target]
             if mpc:

@@ -22,6 +22,14 @@ Rollout protocol (the adaptation service drives it, :mod:`edge_emulator.adapter.
 
 A party that (re)starts after a commit asks the adapter's queryable for the latest bundle and
 commit and applies them (a switch frame in the past means: switch now).
+
+Replays. A party bound to a deployment (``system`` id and ``base``, the digest of the base
+checkpoint every party loads, :func:`base_digest`) refuses bundles and commits signed for another
+system (``wrong_system``) or base (``wrong_base``). With a ``state_path`` it persists the highest
+version it accepted (staged) with its bundle's SHA-256 and rollout id (fsynced), and after a
+restart refuses anything older (``stale_version``) and that version with other weights
+(``version_conflict``, as for any version it holds); the same version and bundle again is how a
+restarted party catches up.
 """
 
 from __future__ import annotations
@@ -29,12 +37,14 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import threading
 import time
+from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from ..transport import BundleRejected, WireError, decode, unpack_bundle
-from .common import check_commit
+from ..transport import BundleRejected, WireError, decode, state_digest, unpack_bundle
+from .common import check_commit, write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -43,8 +53,11 @@ class VersionManager:
     """Thread-safe: bundles and commits arrive on zenoh threads, frames on the main thread."""
 
     def __init__(self, party: str, key: bytes, expected_shapes: Mapping[str, tuple], rejects,
-                 initial_state: dict | None = None, on_activate: Callable[[int, dict], None] | None = None) -> None:
+                 initial_state: dict | None = None, on_activate: Callable[[int, dict], None] | None = None, *,
+                 system: str | None = None, base: str | None = None, state_path: Path | None = None) -> None:
         self.party = party
+        self.system, self.base = system, base
+        self.state_path = Path(state_path) if state_path is not None else None
         self.key = key
         self.expected_shapes = {k: tuple(v) for k, v in expected_shapes.items()}
         self.rejects = rejects
@@ -58,6 +71,33 @@ class VersionManager:
         self.switched_at: float | None = None
         self.switch_frames: dict[int, int] = {}
         self.history: list[dict] = []
+        self.rollout_ids: dict[int, str | None] = {}
+        # the highest version this party accepted (persisted): nothing older is taken again
+        self.floor, self.floor_sha, self.floor_rollout = 0, None, None
+        self._load_floor()
+
+    # -- the persisted floor -----------------------------------------------------------------
+    def _load_floor(self) -> None:
+        p = self.state_path
+        if p is None or not p.exists():
+            return
+        try:
+            d = json.loads(p.read_text())
+            if (d.get("party"), d.get("system"), d.get("base")) != (self.party, self.system, self.base):
+                log.warning("%s: %s belongs to another deployment (party/system/base); starting fresh", self.party, p)
+                return
+            self.floor, self.floor_sha, self.floor_rollout = int(d["version"]), str(d["sha256"]), d.get("rollout")
+            log.info("%s: accepted version %d before (sha256 %s)", self.party, self.floor, self.floor_sha[:12])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            self.rejects.inc("party_state_unreadable")
+            log.warning("%s: party state %s unreadable (%s); starting fresh", self.party, p, exc)
+
+    def _save_floor(self, version: int, sha: str, rollout: str | None) -> None:
+        self.floor, self.floor_sha, self.floor_rollout = version, sha, rollout
+        if self.state_path is not None:
+            write_json_atomic(self.state_path, {"party": self.party, "system": self.system, "base": self.base,
+                                                "version": version, "sha256": sha, "rollout": rollout,
+                                                "t": time.time()}, fsync=True)
 
     # -- incoming ----------------------------------------------------------------------------
     def on_bundle(self, payload: Any) -> int | None:
@@ -69,17 +109,32 @@ class VersionManager:
         except WireError as e:
             raise BundleRejected("envelope", f"weights envelope: {e}") from None
         hint = msg.get("version")
+        try:
+            hint_sha = json.loads(msg["header"])["sha256"] if msg.get("header") else None
+        except (ValueError, KeyError, TypeError):
+            hint_sha = None
         with self._lock:
-            if isinstance(hint, int) and (hint in self.states or hint <= self.active):
+            if isinstance(hint, int) and hint in self.sha and self.sha[hint] == hint_sha:
                 return None  # a re-send of what we hold already
         version, state, meta = unpack_bundle(payload, key=self.key, expected_shapes=self.expected_shapes,
-                                             party=self.party, min_version=self.active + 1)
-        sha = json.loads(msg["header"])["sha256"]
+                                             party=self.party, system=self.system, base=self.base)
+        h = json.loads(msg["header"])
+        sha, rollout = h["sha256"], h.get("rollout")
         with self._lock:
-            if version in self.states:
+            known = self.sha.get(version)
+            if known == sha:
                 return None
+            if known is not None or (version == self.floor and self.floor_sha not in (None, sha)):
+                raise BundleRejected("version_conflict", f"version {version} with other weights than the bundle "
+                                     f"{self.party} accepted (sha256 {(known or self.floor_sha)[:12]})")
+            if version <= self.active or version < self.floor:
+                raise BundleRejected("stale_version", f"bundle version {version}: {self.party} accepted version "
+                                     f"{max(self.floor, self.active)} already (a replay?)")
             self.states[version] = state
             self.sha[version] = sha
+            self.rollout_ids[version] = rollout
+            if version > self.floor:
+                self._save_floor(version, sha, rollout)
             log.info("%s: staged version %d (sha256 %s)", self.party, version, sha[:12])
             pending = self._pending_commits.pop(version, None)
         if pending is not None:
@@ -88,7 +143,7 @@ class VersionManager:
 
     def on_commit(self, payload: Any) -> int | None:
         msg = decode(payload, "commit")
-        check_commit(msg, self.key)
+        check_commit(msg, self.key, system=self.system, base=self.base)
         return self._apply_commit(msg)
 
     def _apply_commit(self, msg: dict) -> int | None:
@@ -98,12 +153,17 @@ class VersionManager:
                 return None
             if v <= self.active:
                 return None
+            if v < self.floor:
+                raise WireError("stale_version", f"commit of version {v}: {self.party} accepted version {self.floor} "
+                                "already (a replay?)")
             if v not in self.states:
                 self._pending_commits[v] = msg  # its bundle is on its way (or must be fetched)
                 return None
             want = dict(msg["sha256"]).get(self.party)
             if want is not None and want != self.sha.get(v):
                 raise WireError("commit_sha_mismatch", f"commit for version {v} names another bundle for {self.party}")
+            if msg.get("rollout") != self.rollout_ids.get(v):
+                raise WireError("commit_rollout_mismatch", f"commit for version {v} names another rollout")
             self.schedule[v] = frame
             log.info("%s: version %d commits at frame %d", self.party, v, frame)
             return v
@@ -169,6 +229,13 @@ class VersionManager:
         with self._lock:
             return {"version": self.active, "active_sha": self.sha.get(self.active), "staged": self.staged,
                     "staged_sha": self.staged_sha(), "switched_at": self.switched_at}
+
+
+def base_digest(system) -> str:
+    """The identity of a base checkpoint: :func:`~edge_emulator.transport.state_digest` of the
+    system's trained parts (compressors, normalizer, decoder; never the backbone), the same on
+    every party that loaded the same checkpoint."""
+    return state_digest({n: t for n, t in system.state_dict().items() if not n.startswith("extractor.")})
 
 
 def sha256_hex(b: bytes) -> str:

@@ -113,7 +113,8 @@ class SnrEstimator:
 class ServerCore:
     def __init__(self, cfg: SystemConfig, decoder_state: dict, *, key: bytes, rejects, deadline_s: float = 0.5,
                  snr_window: int = 128, max_open: int = 4096, clock: FrameClock | None = None,
-                 frame_window_s: float = 30.0, require_clock: bool = False) -> None:
+                 frame_window_s: float = 30.0, require_clock: bool = False, system_id: str | None = None,
+                 base: str | None = None, state_path=None) -> None:
         self.cfg = cfg
         self.K, self.a_out, self.C = cfg.num_devices, cfg.a_out, cfg.num_classes
         self.deadline_s = float(deadline_s)
@@ -125,8 +126,10 @@ class ServerCore:
         self.clock_given = clock is not None
         self.clock_vote = ClockVote(self.K)
         state = {n: t.detach().clone() for n, t in decoder_state.items()}
+        # bound to its deployment (system id, base checkpoint digest) when given one
         self.vm = VersionManager("server", key, {n: tuple(t.shape) for n, t in state.items()}, rejects,
-                                 initial_state=state)
+                                 initial_state=state, system=system_id, base=base if system_id is not None else None,
+                                 state_path=state_path)
         self._np: dict[int, tuple] = {}
         self.snr = SnrEstimator(self.K, snr_window) if cfg.channel == "analog" else None
         self._cond = threading.Condition()

@@ -39,10 +39,12 @@ class ServerOptions:
     parent_pid: int | None = None
     stats: Path | None = None
     insecure_dev_key: bool = False
+    state_file: Path | None = None  # the highest version accepted, persisted (replays refused after a restart)
 
 
 def run_server(o: ServerOptions) -> dict[str, Any]:
     from ..checkpoint import load_checkpoint
+    from ..emulator.versioning import base_digest
     from .core import ServerCore
 
     ks = KeySpace(o.system)
@@ -56,7 +58,7 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
     clock = FrameClock(o.fps, o.t0) if o.fps is not None else None
     core = ServerCore(system.cfg, system.decoder.state_dict(), key=key, rejects=rt.rejects,
                       deadline_s=o.deadline_ms / 1000.0, clock=clock, frame_window_s=o.frame_window_s,
-                      require_clock=True)
+                      require_clock=True, system_id=o.system, base=base_digest(system), state_path=o.state_file)
     published = {"predictions": 0}
 
     def status() -> dict[str, Any]:

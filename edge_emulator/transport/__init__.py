@@ -38,6 +38,7 @@ from .weights import (
     load_key,
     pack_bundle,
     publish_bundle,
+    state_digest,
     unpack_bundle,
 )
 
@@ -49,5 +50,5 @@ __all__ = [
     "DEFAULT_ROUTER_ENDPOINT", "Endpoint", "TransportError", "ZenohConfig", "build_config",
     "free_port", "open_session", "parse_endpoint", "run_router",
     "INSECURE_DEV_KEY", "BundleRejected", "device_party", "load_key", "pack_bundle",
-    "publish_bundle", "unpack_bundle",
+    "publish_bundle", "state_digest", "unpack_bundle",
 ]

@@ -6,15 +6,20 @@ A bundle is one envelope of kind ``"weights"``::
      "version": int, "party": str,            # unsigned routing hints, must equal the header's
      "alg": "hmac-sha256",
      "header": str,                           # canonical JSON, signed: bundle format, version,
-                                              #   party, sha256, n_bytes, meta
+                                              #   party, sha256, n_bytes, meta and, when given,
+                                              #   system (id), base (the base checkpoint's
+                                              #   digest), rollout (the rollout's random id)
      "sig": bytes[32],                        # HMAC-SHA256(key, DOMAIN | len(header) | header | tensors)
      "tensors": bytes}                        # safetensors file (never pickle)
 
 ``party`` names the receiver: ``"server"`` or ``"device/<k>"`` (:func:`device_party`).
 :func:`unpack_bundle` refuses anything it cannot fully verify with :class:`BundleRejected`
 (``reason`` codes: ``envelope``, ``no_signature``, ``unknown_signature``, ``bad_header``,
-``sha256_mismatch``, ``bad_signature``, ``wrong_party``, ``stale_version``, ``unparseable``,
-``missing_tensors``, ``extra_tensors``, ``wrong_shape``, ``non_finite``).
+``sha256_mismatch``, ``bad_signature``, ``wrong_party``, ``wrong_system``, ``wrong_base``,
+``stale_version``, ``unparseable``, ``missing_tensors``, ``extra_tensors``, ``wrong_shape``,
+``non_finite``). A bundle signed for another system id or another base checkpoint
+(``system=`` / ``base=`` of :func:`unpack_bundle`) is refused: a bundle of one deployment never
+goes live in another.
 
 Publish with :func:`publish_bundle` (``CongestionControl.BLOCK``: with zenoh's default DROP a
 large put is silently lost).
@@ -43,6 +48,7 @@ __all__ = [
     "load_key",
     "pack_bundle",
     "publish_bundle",
+    "state_digest",
     "unpack_bundle",
 ]
 
@@ -72,9 +78,11 @@ def _check_party(party: Any) -> str:
     return party
 
 
-def _canonical_header(*, version: int, party: str, sha256: str, n_bytes: int, meta: Mapping[str, Any]) -> str:
+def _canonical_header(*, version: int, party: str, sha256: str, n_bytes: int, meta: Mapping[str, Any],
+                      context: Mapping[str, str] | None = None) -> str:
     doc = {"bundle": BUNDLE_FORMAT, "alg": SIG_ALG, "version": version, "party": party,
            "sha256": sha256, "n_bytes": n_bytes, "meta": meta}
+    doc.update({k: v for k, v in (context or {}).items() if v is not None})
     return json.dumps(doc, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
 
 
@@ -95,8 +103,12 @@ def _check_key(key: Any) -> bytes:
 
 
 def pack_bundle(state: Mapping[str, Any], *, version: int, party: str, key: bytes,
-                meta: Mapping[str, Any] | None = None) -> bytes:
-    """Serialize (safetensors), hash, sign and wrap ``state`` for ``party``."""
+                meta: Mapping[str, Any] | None = None, system: str | None = None, base: str | None = None,
+                rollout: str | None = None) -> bytes:
+    """Serialize (safetensors), hash, sign and wrap ``state`` for ``party``.
+
+    ``system`` (the system id), ``base`` (digest of the base checkpoint, :func:`state_digest`)
+    and ``rollout`` (the rollout's id) go into the signed header."""
     import torch
     from safetensors.torch import save
 
@@ -116,7 +128,8 @@ def pack_bundle(state: Mapping[str, Any], *, version: int, party: str, key: byte
         blob = save({k: v.clone() for k, v in tensors.items()})
     sha = hashlib.sha256(blob).hexdigest()
     try:
-        header = _canonical_header(version=version, party=party, sha256=sha, n_bytes=len(blob), meta=meta)
+        header = _canonical_header(version=version, party=party, sha256=sha, n_bytes=len(blob), meta=meta,
+                                   context={"system": system, "base": base, "rollout": rollout})
     except (TypeError, ValueError) as e:
         raise ValueError(f"bundle meta must be JSON-serializable and finite: {e}") from None
     return encode("weights", version=version, party=party, alg=SIG_ALG, header=header,
@@ -124,12 +137,14 @@ def pack_bundle(state: Mapping[str, Any], *, version: int, party: str, key: byte
 
 
 def unpack_bundle(payload: Any, *, key: bytes, expected_shapes: Mapping[str, tuple] | None = None,
-                  party: str | None = None, min_version: int | None = None) -> tuple[int, dict[str, Any], dict[str, Any]]:
+                  party: str | None = None, min_version: int | None = None, system: str | None = None,
+                  base: str | None = None) -> tuple[int, dict[str, Any], dict[str, Any]]:
     """Verify a bundle; return ``(version, state, meta)`` or raise :class:`BundleRejected`.
 
     ``expected_shapes``: exact tensor names and shapes (e.g. ``{k: tuple(v.shape) for k, v in
     model.state_dict().items()}``).  ``party``: the receiver's own party name.
-    ``min_version``: refuse older versions (replayed bundles).
+    ``min_version``: refuse older versions (replayed bundles). ``system`` / ``base``: refuse a
+    bundle whose signed header names another system id / base checkpoint digest (or none).
     """
     import torch
 
@@ -167,6 +182,10 @@ def unpack_bundle(payload: Any, *, key: bytes, expected_shapes: Mapping[str, tup
         raise BundleRejected("bad_header", "unsigned version/party hints differ from the signed header")
     if party is not None and h_party != party:
         raise BundleRejected("wrong_party", f"bundle is for {h_party!r}, this is {party!r}")
+    if system is not None and h.get("system") != system:
+        raise BundleRejected("wrong_system", f"bundle is for system {h.get('system')!r:.40}, this is {system!r}")
+    if base is not None and h.get("base") != base:
+        raise BundleRejected("wrong_base", "bundle was made for another base checkpoint")
     if min_version is not None and version < min_version:
         raise BundleRejected("stale_version", f"bundle version {version} < {min_version}")
 
@@ -191,6 +210,19 @@ def unpack_bundle(payload: Any, *, key: bytes, expected_shapes: Mapping[str, tup
         if (t.is_floating_point() or t.is_complex()) and not bool(torch.isfinite(t).all()):
             raise BundleRejected("non_finite", f"tensor {name!r} holds NaN or inf")
     return version, state, meta
+
+
+def state_digest(state: Mapping[str, Any]) -> str:
+    """SHA-256 over the names, dtypes, shapes and bytes of ``state`` (sorted by name): the identity
+    of a base checkpoint that every party of one deployment computes alike."""
+    import torch
+
+    m = hashlib.sha256(b"edge-emulator/state-digest/v1\x00")
+    for name in sorted(state):
+        t = state[name].detach().to("cpu").contiguous()
+        m.update(f"{name}|{t.dtype}|{list(t.shape)}|".encode())
+        m.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return m.hexdigest()
 
 
 def publish_bundle(session: Any, key_expr: str, payload: bytes) -> None:
