@@ -162,7 +162,7 @@ class VersionManager:
             want = dict(msg["sha256"]).get(self.party)
             if want is not None and want != self.sha.get(v):
                 raise WireError("commit_sha_mismatch", f"commit for version {v} names another bundle for {self.party}")
-            if msg.get("rollout") != self.rollout_ids.get(v):
+            if msg.get("rollout") is not None and msg["rollout"] != self.rollout_ids.get(v):
                 raise WireError("commit_rollout_mismatch", f"commit for version {v} names another rollout")
             self.schedule[v] = frame
             log.info("%s: version %d commits at frame %d", self.party, v, frame)
