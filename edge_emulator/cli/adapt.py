@@ -149,7 +149,9 @@ def adapt(
 
 def _print(m, rows, method, source, target, channel, cr) -> None:
     table = [{"seed": r["seed"], "candidate": ",".join(f"{k}={v:g}" for k, v in r["params"].items()) or "-",
-              "chosen": "yes" if r["chosen"] else "", "score": r["scores"].get(m["select"], float("nan"))
+              "chosen": "yes" if r["chosen"] else "",
+              "model": "step 1 + 2" if "step1_target_accuracy" in r else ("step 1" if m["method"] == "dasein" else "-"),
+              "score": r["scores"].get(m["select"], float("nan"))
               if m["select"] else "", "target_accuracy": r["target_accuracy"], "source_accuracy": r["source_accuracy"]}
              for r in rows]
     snr_t = ",".join(f"{s:g}" for s in m["snr_db_target"])

@@ -8,6 +8,7 @@ All 12 transfer tasks, CR 0.1, all links at 5 dB, mean ± std over seeds, analog
 | ``test-d`` | source training only (paper preset: Table II), deployed as is |
 | ``dann`` | DANN with the paper preset's schedule |
 | ``dasein-s1-paper`` | DASEIN step 1, ``--preset paper`` |
+| ``test-d-dsan`` | source training only with the dsan preset's schedule (the grid's lambda 0 candidate) |
 | ``dasein-s1-dsan`` | DASEIN step 1, ``--preset dsan`` |
 | ``dasein-s1-auto`` | DASEIN step 1 chosen by ``--select`` (validator ``im``) from ``--grid`` over the dsan preset |
 | ``dasein`` | full DASEIN: the auto-selected step 1, then step 2 (KD) at the target SNR |
@@ -36,11 +37,11 @@ from ..progress import progress_bar
 from .common import (ResultStore, command_line, fmt_pm, load_domains, log_line, machine_info, mean_std,
                      received_features, system_config, thin_history)
 
-COLUMNS = ("test-d", "dann", "dasein-s1-paper", "dasein-s1-dsan", "dasein-s1-auto", "dasein", "sc-da")
-NAMES = {"test-d": "Test-d", "dann": "DANN", "dasein-s1-paper": "DASEIN-S1 (paper)",
+COLUMNS = ("test-d", "dann", "dasein-s1-paper", "test-d-dsan", "dasein-s1-dsan", "dasein-s1-auto", "dasein", "sc-da")
+NAMES = {"test-d": "Test-d", "dann": "DANN", "test-d-dsan": "Test-d (dsan schedule)", "dasein-s1-paper": "DASEIN-S1 (paper)",
          "dasein-s1-dsan": "DASEIN-S1 (dsan)", "dasein-s1-auto": "DASEIN-S1 (auto)", "dasein": "DASEIN",
          "sc-da": "SC-DA"}
-UNIT_OF = {"test-d": "paper", "dasein-s1-paper": "paper", "dann": "dann", "dasein-s1-dsan": "auto",
+UNIT_OF = {"test-d": "paper", "dasein-s1-paper": "paper", "dann": "dann", "test-d-dsan": "auto", "dasein-s1-dsan": "auto",
            "dasein-s1-auto": "auto", "dasein": "auto", "sc-da": "sc-da"}
 TABLE_GRID = "lambda_uda=0,0.1,0.5,1"
 
@@ -170,8 +171,8 @@ def column_values(rows: list[dict], column: str, job: AdaptJob | None = None, ds
         return [r["target_accuracy"] for r in rows if (not r["params"].get("lambda_uda")) == want_zero]
     if column in ("dann", "sc-da"):
         return [r["target_accuracy"] for r in rows]
-    if column == "dasein-s1-dsan":
-        lam = job.cfg.lambda_uda if job is not None else dsan_lambda
+    if column in ("dasein-s1-dsan", "test-d-dsan"):
+        lam = 0.0 if column == "test-d-dsan" else job.cfg.lambda_uda if job is not None else dsan_lambda
         return [r.get("step1_target_accuracy", r["target_accuracy"]) for r in rows
                 if r["params"].get("lambda_uda") == lam and len(r["params"]) == 1]
     chosen = [r for r in rows if r["chosen"]]
