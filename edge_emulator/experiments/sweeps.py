@@ -131,7 +131,7 @@ def run_snr_sweep(*, data: str | None, out: Path, seeds: int = 1, task: str = "p
                         sys_cfg = system_config(classes, backbone=backbone, weights=weights, cr=1.0, channel=channel,
                                                 bits=bits, snr_db=v)
                         cfg = copy.deepcopy(base)
-                        system, hist, secs = fit("test-d", sys_cfg, train, target, cfg, snr_target=[v] * 4)
+                        system, hist, secs = fit("dasein-s1", sys_cfg, train, target, cfg, snr_target=[v] * 4)
                         acc = accuracy_at(system, target, v, s)[0]
                         store.put(key, {"method": "ideal", "cr": 1.0, "snr": v, "seed": s, "seconds": secs,
                                         "target_accuracy": acc, "history": thin_history(hist["epochs"])})
