@@ -152,3 +152,53 @@ def test_a_restarted_party_refuses_replays_of_versions_it_moved_past(tmp_path, b
         assert e.value.reason == "version_conflict"
     core.close()
     other.close()
+
+
+# --------------------------------------------------------------------------- 5. versions never reused
+def test_adapter_state_is_fsynced_file_and_directory(tmp_path, base_system, monkeypatch):
+    import stat
+
+    core = make_adapter(tmp_path / "adapter", base_system)
+    synced: list[str] = []
+    real = os.fsync
+
+    def spy(fd):
+        synced.append("dir" if stat.S_ISDIR(os.fstat(fd).st_mode) else "file")
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", spy)
+    core.save()
+    assert "file" in synced and "dir" in synced, synced
+    core.close()
+
+
+def test_a_lost_state_file_never_reuses_a_version_and_parties_refuse_a_conflict(tmp_path, base_system):
+    """state.json unreadable after v1 went out: the restarted adapter publishes v2, not another
+    v1 (the v1 bundles on disk are untouched); and a party on v1 that is offered v1 with other
+    weights refuses it as ``version_conflict`` (it never counts as acknowledged)."""
+    state_dir = tmp_path / "adapter"
+    core = make_adapter(state_dir, base_system)
+    v1, b1, c1 = rollout(core, seed=1)
+    core.finish(v1, time.time())
+    core.close()
+    (state_dir / "state.json").write_text('{"state": "committed", "vers')  # torn / unreadable
+    core2 = make_adapter(state_dir, base_system)
+    assert core2.st["published"] == 0 and core2.st["version"] == 0  # it forgot ...
+    v = core2.make_rollout(make_system(2), {"snr_target": [0.0] * K, "n_target": 3})
+    assert v == 2, "a version present in rollout/ was reused"  # ... but never reuses a version
+    assert core2.bundles(1) == b1
+    assert any(p.name.startswith("state.json.unreadable") for p in state_dir.iterdir())
+    # rollout/ lost as well: a new v1 with other weights reaches a party on v1
+    vm = device_vm(base_system, 0, "lab", None)
+    assert vm.on_bundle(b1["device/0"]) == 1 and vm.on_commit(c1) == 1 and vm.advance(10 ** 6) == 1
+    wiped = make_adapter(tmp_path / "wiped", base_system)
+    v, b_new, c_new = rollout(wiped, seed=3)
+    assert v == 1
+    with pytest.raises(BundleRejected) as e:
+        vm.on_bundle(b_new["device/0"])
+    assert e.value.reason == "version_conflict"
+    assert vm.active == 1 and vm.sha[1] == json.loads(__import__("msgpack").unpackb(b1["device/0"])["header"])["sha256"]
+    # and the party's report of v1 (the old bundle) is no acknowledgement of the new v1
+    assert _reason(wiped.on_status, status("device", "0", **vm.status()), "device", "0") == "ack_sha_mismatch"
+    core2.close()
+    wiped.close()

@@ -25,8 +25,10 @@
   compressor) and one for the server (the decoder), persisted under ``state_dir/rollout/v<N>/``,
   and a signed commit naming the switch frame and every bundle's SHA-256.
 
-Its state (``state_dir/state.json``) survives restarts: a restarted service neither loses a
-collected sample nor forgets (or repeats) a rollout it made.
+Its state (``state_dir/state.json``, written atomically with file and directory fsynced) survives
+restarts: a restarted service neither loses a collected sample nor forgets a rollout it made; if
+``state.json`` is lost or unreadable, it is set aside and no version present in ``rollout/`` is
+ever published again with other weights (parties refuse that as ``version_conflict``).
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ import torch
 
 from ..cache import FeatureSet
 from ..emulator.clock import ClockVote, FrameWindow
-from ..emulator.common import FrameClock, commit_signature, write_json_atomic
+from ..emulator.common import FrameClock, commit_signature, fsync_dir, write_json_atomic
 from ..emulator.versioning import base_digest
 from ..models import EdgeInferenceSystem
 from ..transport import WireError, decode, device_party, encode, pack_bundle
@@ -62,13 +64,17 @@ def _party_file(party: str) -> str:
 
 
 def _write_bytes_atomic(path: Path, data: bytes) -> None:
+    new_dir = not path.parent.exists()
     path.parent.mkdir(parents=True, exist_ok=True)
+    if new_dir:
+        fsync_dir(path.parent.parent)
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "wb") as fh:
         fh.write(data)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
+    fsync_dir(path.parent)
 
 
 class AdapterCore:
@@ -90,6 +96,7 @@ class AdapterCore:
         self.adapt_after = int(adapt_after)
         self.snr_target_cfg = snr_target
         self.adapt_kw = dict(adapt_kw or {})
+        self.fsync = bool(fsync)
         self.store = OfferStore(self.state_dir / OFFERS_FILE, self.K, self.a_in, fsync=fsync,
                                 max_samples=2 * self.adapt_after if max_samples is None else max_samples,
                                 max_incomplete=max_incomplete)
@@ -118,14 +125,28 @@ class AdapterCore:
             try:
                 st.update(json.loads(p.read_text()))
             except Exception as exc:  # noqa: BLE001
-                log.warning("adapter state %s unreadable (%s); starting fresh (offers are kept)", p, exc)
+                aside = p.with_name(f"state.json.unreadable-{int(time.time())}")
+                os.replace(p, aside)
+                log.warning("adapter state %s unreadable (%s; kept as %s); starting fresh (offers are kept, "
+                            "and no version in %s is used again)", p, exc, aside.name, self.state_dir / "rollout")
         if st["state"] == "training":  # killed while training: train again from the stored samples
             st["state"] = "collecting"
         st["rollouts"] = {int(v): r for v, r in st.get("rollouts", {}).items()}
         return st
 
     def save(self) -> None:
-        write_json_atomic(self.state_dir / "state.json", {**self.st, "rollouts": {str(v): r for v, r in self.st["rollouts"].items()}})
+        """Persist the state (file and directory fsynced: a published version is never forgotten)."""
+        write_json_atomic(self.state_dir / "state.json", {**self.st, "rollouts": {str(v): r for v, r in self.st["rollouts"].items()}},
+                          fsync=self.fsync)
+
+    def versions_on_disk(self) -> list[int]:
+        """The versions that have a directory ``rollout/v<N>`` (published at some time)."""
+        d = self.state_dir / "rollout"
+        out = []
+        for p in d.iterdir() if d.is_dir() else ():
+            if p.name.startswith("v") and p.name[1:].isdigit():
+                out.append(int(p.name[1:]))
+        return sorted(out)
 
     @property
     def state(self) -> str:
@@ -292,8 +313,10 @@ class AdapterCore:
         return new, hist
 
     def make_rollout(self, new: EdgeInferenceSystem, hist: dict) -> int:
-        """Sign and persist the bundles of the next version; returns it."""
-        v = self.st["published"] + 1
+        """Sign and persist the bundles of the next version; returns it. A version is never reused:
+        the next one is above the last published and above every version in ``rollout/`` (whose
+        bundles parties may hold though ``state.json`` was lost)."""
+        v = max([self.st["published"], *self.versions_on_disk()]) + 1
         meta = {"snr_target": hist.get("snr_target"), "n_target": hist.get("n_target")}
         rollout_id = secrets.token_hex(8)
         bind = {"system": self.system_id, "base": self.base, "rollout": rollout_id}
