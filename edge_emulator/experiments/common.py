@@ -12,11 +12,10 @@ import copy
 import json
 import logging
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
