@@ -68,6 +68,11 @@ def new_system(system_cfg: SystemConfig, cfg: AdaptConfig, extractor: nn.Module 
     return system
 
 
+def source_ce(st: Step) -> Tensor:
+    """Per-model cross-entropy of the labeled source batch (eq. 8), ``[M]``."""
+    return F.cross_entropy(st.logits_s.flatten(0, 1), st.y_s.flatten(), reduction="none").view(st.y_s.shape).mean(1)
+
+
 def _progress(context: dict | None) -> Callable | None:
     return (context or {}).get("on_epoch")
 
@@ -108,7 +113,7 @@ def train_uda(system_cfg: SystemConfig, source, target, members: Sequence[Member
     align = bool((lam > 0).any())
 
     def loss_fn(st: Step):
-        ce = F.cross_entropy(st.logits_s.flatten(0, 1), st.y_s.flatten(), reduction="none").view(st.y_s.shape).mean(1)
+        ce = source_ce(st)
         if not align:
             return ce, {"ce": ce.detach()}
         u = lmmd(st.z_s.flatten(2), st.z_t.flatten(2), st.y_s, torch.softmax(st.logits_t, -1))
@@ -151,7 +156,7 @@ def dann(system_cfg, source, target, members, *, context=None):
     w = float(cfg.dann_weight)
 
     def loss_fn(st: Step):
-        ce = F.cross_entropy(st.logits_s.flatten(0, 1), st.y_s.flatten(), reduction="none").view(st.y_s.shape).mean(1)
+        ce = source_ce(st)
         a = adv(st.z_s.flatten(2), st.z_t.flatten(2))
         return ce + w * a, {"ce": ce.detach(), "adv": a.detach()}
 
@@ -186,7 +191,7 @@ def step2(teachers: Sequence[EdgeInferenceSystem], source, target, members: Sequ
     lam1, lam2 = _lambdas(members, "lambda1").to(cfg.device), _lambdas(members, "lambda2").to(cfg.device)
 
     def loss_fn(st: Step):
-        ce = F.cross_entropy(st.logits_s.flatten(0, 1), st.y_s.flatten(), reduction="none").view(st.y_s.shape).mean(1)
+        ce = source_ce(st)
         u = lmmd(st.z_s.flatten(2), st.z_t.flatten(2), st.y_s, torch.softmax(st.logits_t, -1))
         with torch.no_grad():
             t_logits, _ = teacher(st.x_t, t_noise, t_gens)
