@@ -104,6 +104,7 @@ def adapt(
     from ..adapt.select import parse_grid
     from ..checkpoint import save_checkpoint
     from ..config import ConfigError, parse_snr, write_json
+    from ..progress import progress_bar
 
     setup_logging(verbose)
     t0 = time.perf_counter()
@@ -123,6 +124,11 @@ def adapt(
     g = parse_grid(grid if grid is not None else (DEFAULT_GRID if validator else None))
     if source == target:
         raise ConfigError(f"source and target are the same domain ({source!r})")
+    from ..config import SystemConfig
+
+    # every option is checked before any work (the dataset and the features come after)
+    AdaptJob(method, SystemConfig(num_classes=2, feature_dim=1, cr=cr, channel=channel, bits=bits), cfg,
+             seeds=seeds, select=validator, grid=g).validate()
     k = 4
     snr_s = parse_snr(snr_source, k)
     snr_t = parse_snr(snr_target, k) if snr_target is not None else snr_s
@@ -135,7 +141,16 @@ def adapt(
            "cache_dir": cache_dir, "extractor": ex if not finetune_backbone else None, "out": out}
     if finetune_backbone:
         ctx["extractor"] = ex.module
-    result = run_job(job, src, tgt, context=ctx)
+    epochs_total = sum(set(g.get("epochs", [cfg.epochs]))) + (cfg.e_f(channel) if method == "dasein" else 0)
+    with progress_bar(f"{method} {source}->{target}", epochs_total) as bar:
+        done = [0]
+
+        def on_epoch(e, rows):
+            done[0] += 1
+            bar(done[0], info=f"{rows[0].get('stage', '')} loss {sum(r.get('loss', 0) for r in rows) / len(rows):.3f}")
+
+        ctx["on_epoch"] = on_epoch
+        result = run_job(job, src, tgt, context=ctx)
     rows = report(result, src, tgt)
     m = _metrics(job, result, rows, source=source, target=target, data_root=str(folder.root),
                  weights_id=ex.identity, seconds=time.perf_counter() - t0)
