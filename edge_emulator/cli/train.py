@@ -64,7 +64,13 @@ def eval_cmd(
     out: Optional[Path] = typer.Option(None, "--out", help="Where to write eval.json and the confusion matrix PNG (default: the checkpoint)"),
     max_per_class: Optional[int] = typer.Option(None, help="Use only the first N images of each class"),
     cache_dir: Optional[Path] = typer.Option(None, help="Feature cache directory"),
-    seed: int = typer.Option(0, help="Seed of the channel noise"),
+    seed: int = typer.Option(0, help="Seed of the channel noise (and fading gains)"),
+    fading: str = typer.Option("none", "--fading", help="Block fading of every link: none, rayleigh, rician (--snr is then the average SNR)"),
+    rician_k: float = typer.Option(4.0, "--rician-k", help="Rician K-factor, linear (LOS over scattered power)"),
+    coherence: int = typer.Option(1, "--coherence", help="Coherence time in frames (samples of the domain, in order)"),
+    csi: str = typer.Option("perfect", "--csi", help="Receiver's gain for zero-forcing: perfect, or estimated (LS on --pilots pilots)"),
+    pilots: int = typer.Option(4, "--pilots", help="Pilot symbols per frame for --csi estimated"),
+    shadowing: float = typer.Option(0.0, "--shadowing", help="Log-normal shadowing sigma in dB (0: none; one draw per link)"),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Accuracy of a checkpoint on one domain, and its confusion matrix."""
@@ -72,9 +78,12 @@ def eval_cmd(
 
     setup_logging(verbose)
     r = run_eval(checkpoint=checkpoint, data=data, domain=domain, snr=snr, channel=channel, bits=bits, out=out,
-                 max_per_class=max_per_class, cache_dir=cache_dir, seed=seed)
+                 max_per_class=max_per_class, cache_dir=cache_dir, seed=seed, fading=fading, rician_k=rician_k,
+                 coherence=coherence, csi=csi, pilots=pilots, shadowing_db=shadowing)
+    fd = r.get("fading")
+    link = "awgn" if fd is None else fd["kind"] + (f" K={fd['k_factor']:g}" if fd["kind"] == "rician" else "") + f", {fd['csi']} CSI"
     print_table(f"eval {domain}", [{"domain": domain, "snr_db": ",".join(f"{s:g}" for s in r["snr_db"]),
-                                    "channel": r["channel"], "accuracy": r["accuracy"], "n": r["n"]}])
+                                    "channel": r["channel"], "link": link, "accuracy": r["accuracy"], "n": r["n"]}])
     console.print(f"confusion matrix: {r['confusion_png']}")
 
 
