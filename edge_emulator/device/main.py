@@ -3,7 +3,10 @@
 Publishes ``device/<k>/features`` (every frame) and ``device/<k>/offer`` (every
 ``offer_every``-th frame while the adaptation service is collecting); subscribes to its
 rollout bundles ``rollout/*/device/<k>``, the commits ``rollout/commit`` and the adaptation
-service's ``adapter/status``; declares ``alive/device/<k>``. It starts streaming when every
+service's ``adapter/status``; declares ``alive/device/<k>``. It fetches the latest rollout when it
+starts and then polls for it every ``poll_s`` seconds (and at once when the adapter announces a
+committed version it does not run), so a device restarted while the adapter was down reaches
+the current version once the adapter is back. It starts streaming when every
 device and the server are up (or after ``wait_peers`` seconds), at the shared clock's next frame.
 """
 
@@ -17,7 +20,7 @@ from typing import Any
 
 from ..transport import KeySpace, WireError, ZenohConfig, decode, device_index, load_key, safe_callback
 from ..emulator.common import FrameClock, FrameRanges, ProcessRuntime, limit_threads
-from ..emulator.net import AliveTracker, block_publisher, fetch
+from ..emulator.net import AliveTracker, RolloutPoller, block_publisher, fetch
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +32,7 @@ class DeviceOptions:
     connect: list[str]
     system: str = "default"
     key: str | None = None
+    key_file: Path | None = None  # the signing key's file (0600), or the systemd credential edge-emu-key
     data: str | None = None
     domain: str | None = None
     max_per_class: int | None = None
@@ -45,6 +49,7 @@ class DeviceOptions:
     duration: float | None = None
     insecure_dev_key: bool = False
     state_file: Path | None = None  # the highest version accepted, persisted (replays refused after a restart)
+    poll_s: float = 2.0  # ask the adapter's queryable for the latest commit this often
 
 
 def default_target(folder, source: str | None) -> str:
@@ -63,7 +68,7 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
     ks = KeySpace(o.system)
     rt = ProcessRuntime("device", str(o.index), ks, parent_pid=o.parent_pid, stats_path=o.stats)
     rt.install_signals()
-    key = load_key(o.key, allow_insecure_default=o.insecure_dev_key)
+    key = load_key(o.key, key_file=o.key_file, allow_insecure_default=o.insecure_dev_key)
     limit_threads()
     system, meta = load_checkpoint(o.checkpoint, with_extractor=True)
     folder = open_dataset(o.data if o.data is not None else meta.get("data"), per_class=o.builtin_per_class)
@@ -109,8 +114,12 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
             core.vm.on_commit(sample.payload)
 
         def on_adapter(sample) -> None:
-            adapter_state["state"] = decode(sample.payload, "adapter_status")["state"]
+            msg = decode(sample.payload, "adapter_status")
+            adapter_state["state"] = msg["state"]
+            if msg["state"] == "committed" and msg["version"] > core.vm.active and poller is not None:
+                poller.poke()  # the adapter is (back) on a version this device does not run: ask now
 
+        poller = None
         subs = [session.declare_subscriber(ks.rollout_device_all(o.index), safe_callback(on_bundle, rt.rejects, name="bundle")),
                 session.declare_subscriber(ks.rollout_commit(), safe_callback(on_commit, rt.rejects, name="commit")),
                 session.declare_subscriber(ks.adapter_status(), safe_callback(on_adapter, rt.rejects, name="adapter_status"))]
@@ -123,6 +132,9 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
                 lambda: core.vm.on_commit(p), rt.rejects, name="fetch commit")())
 
         catch_up()
+        # and for ever after: a commit this device missed (the adapter was down when it restarted)
+        poller = RolloutPoller(session, core.vm, ks.rollout_device_all(o.index), ks.rollout_commit(), rt.rejects,
+                               period_s=o.poll_s, on_staged=rt.request_status).start()
         rt.declare_alive()
         state["state"] = "waiting"
         rt.publish_status(force=True)
@@ -137,7 +149,6 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
         rt.publish_status(force=True)  # its clock (fps, t0) reaches the server before its first frame
         t_start = time.time()
         nxt = clock.frame_at(time.time() + 0.25) + 1
-        last_fetch = time.monotonic()
         while not rt.stop.is_set():
             if o.duration is not None and time.time() - t_start >= o.duration:
                 break
@@ -157,7 +168,10 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
             if view is None:
                 counters["unreadable"] += 1
             else:
+                before = core.vm.active
                 feat, offer = core.process(nxt, view, label, t_cap)
+                if core.vm.active != before:
+                    rt.request_status()  # the switch, confirmed at once
                 pub_f.put(feat)
                 sent.add(nxt)
                 counters["frames_sent"] += 1
@@ -165,11 +179,9 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
                     pub_o.put(offer)
                     counters["offers_sent"] += 1
             nxt += 1
-            if core.vm.needs_bundle() and time.monotonic() - last_fetch > 2.0:
-                last_fetch = time.monotonic()
-                catch_up()
             rt.tick()
         state["state"] = "stopped"
+        poller.stop()
         alive.undeclare()
         for s in subs:
             s.undeclare()

@@ -1,5 +1,6 @@
 """Thin Zenoh helpers shared by the process mains: liveliness tracking, fetching the latest
-rollout from the adaptation service's queryable, and reliable publishers."""
+rollout from the adaptation service's queryable (once, :func:`fetch`, and for ever,
+:class:`RolloutPoller`), and reliable publishers."""
 
 from __future__ import annotations
 
@@ -75,3 +76,58 @@ def fetch(session, selector: str, handle: Callable[[Any, str], Any], timeout: fl
     except Exception as exc:  # noqa: BLE001 - no queryable, router away: nothing to fetch
         log.debug("get %s failed: %s", selector, exc)
     return n
+
+
+class RolloutPoller:
+    """Keeps a party on the current rollout whatever it missed (it restarted while the adaptation
+    service was down, a commit was lost): every ``period_s`` (and at once on :meth:`poke`) it asks
+    the adapter's queryable for the latest commit (small), and when that names a version whose
+    bundle this party lacks, for its bundle too. On its own thread, so a slow or absent adapter
+    never stalls the party's frames; every refusal is counted like a pushed message's."""
+
+    def __init__(self, session, vm, bundle_sel: str, commit_sel: str, rejects, *, period_s: float = 2.0,
+                 timeout_s: float = 2.0, on_staged: Callable[[], None] | None = None) -> None:
+        self.session, self.vm, self.bundle_sel, self.commit_sel = session, vm, bundle_sel, commit_sel
+        self.rejects, self.period_s, self.timeout_s, self.on_staged = rejects, float(period_s), float(timeout_s), on_staged
+        self.polls = 0
+        self._stop = threading.Event()
+        self._poke = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _bundle(self, payload) -> None:
+        if self.vm.on_bundle(payload) is not None and self.on_staged is not None:
+            self.on_staged()
+
+    def poll(self) -> None:
+        """One round: the commit, then (if it names a version not held) the bundle."""
+        self.polls += 1
+        commit = safe_callback(lambda p, k: self.vm.on_commit(p), self.rejects, name="poll commit")
+        bundle = safe_callback(lambda p, k: self._bundle(p), self.rejects, name="poll bundle")
+        fetch(self.session, self.commit_sel, commit, timeout=self.timeout_s)
+        if self.vm.needs_bundle():
+            fetch(self.session, self.bundle_sel, bundle, timeout=self.timeout_s)
+
+    def poke(self) -> None:
+        self._poke.set()
+
+    def start(self) -> "RolloutPoller":
+        def loop() -> None:
+            while not self._stop.is_set():
+                self._poke.wait(self.period_s)
+                self._poke.clear()
+                if self._stop.is_set():
+                    break
+                try:
+                    self.poll()
+                except Exception as exc:  # noqa: BLE001 - session closing
+                    log.debug("rollout poll: %s", exc)
+
+        self._thread = threading.Thread(target=loop, name="rollout-poll", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._poke.set()
+        if self._thread is not None:
+            self._thread.join(self.timeout_s + 1.0)

@@ -3,7 +3,8 @@
 Subscribes to ``device/*/features``, its bundles ``rollout/*/server`` and ``rollout/commit``;
 publishes ``server/predictions`` (one per frame) and ``server/snr`` (the link SNR estimates,
 once a second); declares ``alive/server/<id>`` and follows the devices' tokens (a device that is
-down is not waited for). It reads the devices' status messages (``status/device/*``) for the
+down is not waited for). It fetches the latest rollout when it starts and then polls for it
+every ``poll_s`` seconds, so a server restarted while the adapter was down catches up. It reads the devices' status messages (``status/device/*``) for the
 frame clock when it is not given ``--fps`` / ``--t0``: views are refused (``no_clock``) until a
 strict majority of the devices announce the same clock, and after that only frames within
 ``--frame-window`` seconds of the clock are accepted.
@@ -19,7 +20,7 @@ from typing import Any
 
 from ..transport import KeySpace, WireError, ZenohConfig, device_index, encode, load_key, safe_callback
 from ..emulator.common import FrameClock, ProcessRuntime, limit_threads, status_key_party
-from ..emulator.net import AliveTracker, block_publisher, fetch
+from ..emulator.net import AliveTracker, RolloutPoller, block_publisher, fetch
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +32,7 @@ class ServerOptions:
     system: str = "default"
     id: str = "0"
     key: str | None = None
+    key_file: Path | None = None  # the signing key's file (0600), or the systemd credential edge-emu-key
     deadline_ms: float = 500.0
     snr_period: float = 1.0
     fps: float | None = None  # the shared frame clock (with t0); None: adopted from the devices
@@ -40,6 +42,7 @@ class ServerOptions:
     stats: Path | None = None
     insecure_dev_key: bool = False
     state_file: Path | None = None  # the highest version accepted, persisted (replays refused after a restart)
+    poll_s: float = 2.0  # ask the adapter's queryable for the latest commit this often
 
 
 def run_server(o: ServerOptions) -> dict[str, Any]:
@@ -50,7 +53,7 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
     ks = KeySpace(o.system)
     rt = ProcessRuntime("server", o.id, ks, parent_pid=o.parent_pid, stats_path=o.stats)
     rt.install_signals()
-    key = load_key(o.key, allow_insecure_default=o.insecure_dev_key)
+    key = load_key(o.key, key_file=o.key_file, allow_insecure_default=o.insecure_dev_key)
     limit_threads()
     system, meta = load_checkpoint(o.checkpoint, with_extractor=False)
     if (o.fps is None) != (o.t0 is None):
@@ -105,8 +108,11 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
         alive = AliveTracker(session, ks, rt.rejects, on_change=on_alive)
         fetch(session, ks.rollout_server_all(), lambda p, k: safe_callback(lambda: core.vm.on_bundle(p), rt.rejects)())
         fetch(session, ks.rollout_commit(), lambda p, k: safe_callback(lambda: core.vm.on_commit(p), rt.rejects)())
+        # and for ever after: a commit the server missed (the adapter was down when it restarted)
+        poller = RolloutPoller(session, core.vm, ks.rollout_server_all(), ks.rollout_commit(), rt.rejects,
+                               period_s=o.poll_s, on_staged=rt.request_status).start()
         rt.declare_alive()
-        last_snr = last_fetch = 0.0
+        last_snr = 0.0
 
         def publish(preds) -> None:
             for p in preds:
@@ -114,7 +120,10 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
             published["predictions"] += len(preds)
 
         while not rt.stop.is_set():
+            before = core.vm.active
             publish(core.decode(core.collect(timeout=0.05)))
+            if core.vm.active != before:
+                rt.request_status()  # the switch, confirmed at once
             now = time.time()
             if now - last_snr >= o.snr_period:
                 last_snr = now
@@ -122,12 +131,10 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
                 if any(e is not None for e in est):
                     pub_snr.put(encode("snr", t=now, snr_db=[float("nan") if e is None else e for e in est],
                                        frame=core.last_decoded))
-            if core.vm.needs_bundle() and now - last_fetch > 2.0:
-                last_fetch = now
-                fetch(session, ks.rollout_server_all(), lambda p, k: safe_callback(lambda: core.vm.on_bundle(p), rt.rejects)())
             rt.tick()
         # shutdown: the frames still open are decoded (incomplete) rather than lost
         publish(core.drain())
+        poller.stop()
         alive.undeclare()
         for s in subs:
             s.undeclare()
