@@ -123,6 +123,7 @@ cat >"$OUT/router.json5" <<EOF
         listen_private_key: "$INSTALL/router.key",
         enable_mtls: true,
       },
+      rx: { max_message_size: 67108864 },
     },
   },
 }
@@ -150,6 +151,8 @@ for id in "${IDS[@]}"; do
         enable_mtls: true,
         verify_name_on_connect: true,
       },
+      // the largest message accepted from the router (zenoh's default: 1 GiB)
+      rx: { max_message_size: 67108864 },
     },
   },
 }

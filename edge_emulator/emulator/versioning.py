@@ -72,6 +72,10 @@ class VersionManager:
         self.switch_frames: dict[int, int] = {}
         self.history: list[dict] = []
         self.rollout_ids: dict[int, str | None] = {}
+        # a bundle's expected size (its tensors as float32, twice over for slack, + header and
+        # envelope): the cap checked before a payload is copied
+        n = sum(math.prod(s) for s in self.expected_shapes.values())
+        self.max_bundle_bytes = 8 * n + (64 << 10)
         # the highest version this party accepted (persisted): nothing older is taken again
         self.floor, self.floor_sha, self.floor_rollout = 0, None, None
         self._load_floor()
@@ -105,9 +109,9 @@ class VersionManager:
 
         Raises BundleRejected (the caller's safe_callback counts it)."""
         try:
-            msg = decode(payload, "weights")
+            msg = decode(payload, "weights", max_bytes=self.max_bundle_bytes)
         except WireError as e:
-            raise BundleRejected("envelope", f"weights envelope: {e}") from None
+            raise BundleRejected("too_large" if e.reason == "too_large" else "envelope", f"weights envelope: {e}") from None
         hint = msg.get("version")
         try:
             hint_sha = json.loads(msg["header"])["sha256"] if msg.get("header") else None
@@ -117,7 +121,8 @@ class VersionManager:
             if isinstance(hint, int) and hint in self.sha and self.sha[hint] == hint_sha:
                 return None  # a re-send of what we hold already
         version, state, meta = unpack_bundle(payload, key=self.key, expected_shapes=self.expected_shapes,
-                                             party=self.party, system=self.system, base=self.base)
+                                             party=self.party, system=self.system, base=self.base,
+                                             max_bytes=self.max_bundle_bytes)
         h = json.loads(msg["header"])
         sha, rollout = h["sha256"], h.get("rollout")
         with self._lock:

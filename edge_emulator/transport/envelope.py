@@ -14,6 +14,11 @@ as ``np.ndarray``.  Fields not in the schema pass through untouched (newer sende
 fields); schemas live in :data:`SCHEMAS` and processes may extend them
 (:func:`register_schema`).  Every refusal is a :class:`WireError` (a ``ValueError``) with a
 one-line message and a short ``reason`` code, for counting in a :class:`RejectCounter`.
+
+Sizes are checked before anything is copied: :func:`decode` refuses a payload longer than its
+kind's cap (``too_large``: :data:`MAX_PAYLOAD_BYTES`, or the receiver's own, exact ``max_bytes``,
+e.g. the edge server's ``a_out`` floats) before unpacking it, and an array's dtype, shape and
+byte count are checked against its spec before its data is copied.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ __all__ = [
     "ALLOWED_DTYPES",
     "ENVELOPE_VERSION",
     "MAX_ARRAY_BYTES",
+    "MAX_PAYLOAD_BYTES",
     "SCHEMAS",
     "Array",
     "DictOf",
@@ -54,7 +60,20 @@ log = logging.getLogger(__name__)
 
 ENVELOPE_VERSION = 1
 ALLOWED_DTYPES = ("float16", "float32", "float64", "int8", "uint8", "int32", "int64", "bool")
-MAX_ARRAY_BYTES = 1 << 30  # 1 GiB: default cap of one decoded array
+MAX_ARRAY_BYTES = 1 << 30  # 1 GiB: default cap of one decoded array (no schema uses it)
+#: the cap of one payload of each kind, checked before it is unpacked (receivers that know the
+#: exact sizes pass a tighter ``max_bytes`` to :func:`decode`); other kinds: ``DEFAULT_MAX_PAYLOAD``
+MAX_PAYLOAD_BYTES: dict[str, int] = {
+    "features": 64 << 10,  # z: a_out float32 (a_out <= 2048 for every backbone)
+    "offer": 64 << 10,  # f: a_in float16 / float32 (a_in <= 2048)
+    "prediction": 64 << 10,  # probs: C floats
+    "snr": 16 << 10,
+    "commit": 64 << 10,
+    "adapter_status": 16 << 10,
+    "status": 64 << 10,
+    "weights": 64 << 20,  # one compressor or the decoder, float32 (see VersionManager for the exact cap)
+}
+DEFAULT_MAX_PAYLOAD = 64 << 10
 
 
 class WireError(ValueError):
@@ -153,6 +172,17 @@ class Array:
     max_bytes: int = MAX_ARRAY_BYTES
 
     def check(self, name: str, value: Any) -> np.ndarray:
+        # dtype and shape from the metadata first: nothing is copied for an array of the wrong size
+        if isinstance(value, Mapping):
+            dtype, shape = value.get("dtype"), value.get("shape")
+            if self.dtypes is not None and isinstance(dtype, str) and dtype not in self.dtypes:
+                raise WireError("bad_array", f"field {name!r}: dtype {dtype} not in {list(self.dtypes)}")
+            if isinstance(shape, (list, tuple)):
+                if self.ndim is not None and len(shape) != self.ndim:
+                    raise WireError("bad_array", f"field {name!r}: rank {len(shape)}, expected {self.ndim}")
+                if self.shape is not None and (len(shape) != len(self.shape) or any(
+                        s is not None and s != n for s, n in zip(self.shape, shape))):
+                    raise WireError("bad_array", f"field {name!r}: shape {list(shape)!r:.80}, expected {list(self.shape)}")
         try:
             arr = decode_array(value, max_bytes=self.max_bytes)
         except WireError as e:
@@ -244,7 +274,7 @@ def _check(name: str, spec: Any, value: Any) -> Any:
 
 
 # --------------------------------------------------------------------------- message kinds
-_F32_VEC = Array(dtypes=("float32",), ndim=1)
+_F32_VEC = Array(dtypes=("float32",), ndim=1, max_bytes=MAX_PAYLOAD_BYTES["features"])
 
 SCHEMAS: dict[str, dict[str, Any]] = {
     # device k -> server: channel output of one frame.  t_* are unix seconds (time.time()).
@@ -262,7 +292,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "frame": int,
         "device": int,
         "version": int,
-        "f": Array(dtypes=("float16", "float32"), ndim=1),  # [a_in]
+        "f": Array(dtypes=("float16", "float32"), ndim=1, max_bytes=MAX_PAYLOAD_BYTES["offer"]),  # [a_in]
         "t": float,
         "label": Opt(int),
     },
@@ -271,7 +301,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "frame": int,
         "version": int,
         "pred": int,
-        "probs": Array(dtypes=("float16", "float32"), ndim=1),  # [C]
+        "probs": Array(dtypes=("float16", "float32"), ndim=1, max_bytes=MAX_PAYLOAD_BYTES["prediction"]),  # [C]
         "complete": bool,  # all K devices' features arrived in time
         "missing": ListOf(int),  # device indices that were zero-filled
         "latency_ms": float,  # decision time - earliest t_capture
@@ -348,24 +378,34 @@ def encode(kind: str, **fields: Any) -> bytes:
 _DEFAULT = object()
 
 
-def _payload_bytes(payload: Any) -> bytes:
+def _payload_bytes(payload: Any, max_bytes: int | None = None, kind: str | None = None) -> bytes:
+    """The payload's bytes; ``too_large`` (before any copy) when it is longer than ``max_bytes``."""
     if isinstance(payload, (bytes, bytearray, memoryview)):
-        return payload
-    to_bytes = getattr(payload, "to_bytes", None)  # zenoh.ZBytes
-    if callable(to_bytes):
-        return to_bytes()
-    raise WireError("not_msgpack", f"payload must be bytes, got {type(payload).__name__}")
+        n = len(payload)
+    elif callable(getattr(payload, "to_bytes", None)):  # zenoh.ZBytes: its length without copying it
+        n = len(payload)
+    else:
+        raise WireError("not_msgpack", f"payload must be bytes, got {type(payload).__name__}")
+    if max_bytes is not None and n > max_bytes:
+        raise WireError("too_large", f"{kind or 'message'} of {n} bytes exceeds its cap of {max_bytes}")
+    return payload if isinstance(payload, (bytes, bytearray, memoryview)) else payload.to_bytes()
 
 
-def decode(payload: Any, expect_kind: str | None = None, schema: Mapping[str, Any] | None | object = _DEFAULT) -> dict[str, Any]:
+def decode(payload: Any, expect_kind: str | None = None, schema: Mapping[str, Any] | None | object = _DEFAULT,
+           *, max_bytes: int | None = None) -> dict[str, Any]:
     """Validate and decode one envelope.
 
     ``payload``: bytes or a ``zenoh.ZBytes``.  ``expect_kind``: refuse other kinds.
     ``schema``: field specs; left out, the registered ``SCHEMAS[kind]`` (if any); ``None``
-    or ``{}`` checks only the envelope.  Returns the message dict (array fields decoded,
-    absent optional fields set to their default).
+    or ``{}`` checks only the envelope.  ``max_bytes``: the payload's cap, checked before it is
+    copied or unpacked (``too_large``); left out, ``MAX_PAYLOAD_BYTES[expect_kind]`` (or
+    ``DEFAULT_MAX_PAYLOAD``); without ``expect_kind``, the largest cap of any kind. Returns the
+    message dict (array fields decoded, absent optional fields set to their default).
     """
-    raw = _payload_bytes(payload)
+    if max_bytes is None:
+        max_bytes = (MAX_PAYLOAD_BYTES.get(expect_kind, DEFAULT_MAX_PAYLOAD) if expect_kind is not None
+                     else max(MAX_PAYLOAD_BYTES.values()))
+    raw = _payload_bytes(payload, max_bytes, expect_kind)
     try:
         msg = msgpack.unpackb(raw, raw=False, strict_map_key=True)
     except msgpack.ExtraData:

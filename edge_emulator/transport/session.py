@@ -19,6 +19,9 @@ that arrive again.  What the generated config sets for that:
   Zenoh's default (1000 -> 4000 ms) also reconnects, just up to 4 s later.
 * ``scouting/delay: 0`` for a router without multicast scouting (zenoh otherwise waits 500 ms
   in ``open``, for scouting answers that cannot come).
+* ``transport/link/rx/max_message_size`` = ``ZenohConfig.max_message_bytes`` (64 MiB, zenoh's
+  default is 1 GiB): the largest message a session accepts from a link (a weight bundle is a few
+  MiB at most); the message decoders cap each kind far below (``MAX_PAYLOAD_BYTES``).
 
 Anything else goes through ``ZenohConfig.extra_json5``: a JSON5 document in zenoh's own config
 format, merged over the generated config (its settings win).
@@ -38,6 +41,7 @@ import zenoh
 
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
+    "MAX_MESSAGE_BYTES",
     "Endpoint",
     "TransportError",
     "ZenohConfig",
@@ -51,6 +55,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+MAX_MESSAGE_BYTES = 64 << 20  # zenoh's receive limit per message (its default: 1 GiB)
 MODES = ("client", "peer", "router")
 PROTOCOLS = ("tcp", "udp", "tls", "quic")
 
@@ -124,6 +129,7 @@ class ZenohConfig:
     connect_timeout_ms: int = 10_000
     retry_init_ms: int = 250
     retry_max_ms: int = 1_000
+    max_message_bytes: int = MAX_MESSAGE_BYTES
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -136,6 +142,8 @@ class ZenohConfig:
             raise ValueError(f"connect_timeout_ms must be >= -1 (-1 = wait forever), got {self.connect_timeout_ms}")
         if not (0 < self.retry_init_ms <= self.retry_max_ms):
             raise ValueError("need 0 < retry_init_ms <= retry_max_ms")
+        if not 65536 <= self.max_message_bytes <= (1 << 30):
+            raise ValueError(f"max_message_bytes must be within 64 KiB .. 1 GiB, got {self.max_message_bytes}")
 
     def endpoints(self) -> tuple[list[str], list[str]]:
         """(connect, listen) with the mode's defaults filled in."""
@@ -186,6 +194,7 @@ def build_config(cfg: ZenohConfig) -> zenoh.Config:
         },
         "listen": {"endpoints": listen},
         "scouting": scouting,
+        "transport": {"link": {"rx": {"max_message_size": int(cfg.max_message_bytes)}}},
     }
     if cfg.mode == "client":  # peers / routers keep zenoh's "connect in the background forever"
         doc["connect"].update(timeout_ms=cfg.connect_timeout_ms, exit_on_failure=False)
