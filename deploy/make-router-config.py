@@ -1,11 +1,11 @@
 #!/usr/bin/env python3
 """Write the edge-emu Zenoh router config (JSON5): TLS listener, mutual TLS, access control.
 
-    python deploy/make-router-config.py [--devices 4] [--system '*'] [--listen tls/0.0.0.0:7447]
+    python deploy/make-router-config.py [--devices 4] [--system default] [--listen tls/0.0.0.0:7447]
         [--certs /etc/edge-emu/tls] [-o deploy/zenoh/router.json5]
 
 ``deploy/zenoh/router.json5`` is this script's output for the defaults (a test checks that they
-agree).  Regenerate it for another number of devices, or to pin the system id.
+agree).  Regenerate it for another number of devices, or for your system id(s).
 
 Access control (zenoh 1.x ``access_control``), enforced by the router: every client connects to
 the router (client mode), so every message crosses it.  ``default_permission: "deny"``; each role
@@ -30,7 +30,9 @@ only when the router allows both its ingress from the publisher and its egress t
 subscriber, so e.g. a device cannot read another device's weights, nor publish predictions or a
 rollout.  Every publishing role is also told which subscriptions exist (declarations only,
 no data: a declared zenoh publisher sends only while it knows of a matching subscriber).
-Keys are relative to ``edge/<system>``; ``--system '*'`` (default) allows any system id.
+Keys are relative to ``edge/<system>``: the rules are generated per system id (``--system``,
+default ``default``; several: ``--system lab1,lab2``). A wildcard is refused: with ``'*'`` the
+identities of one deployment could use the keys of every other system on the router.
 
 Stdlib only: it runs on a router host without the package installed.
 """
@@ -39,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -46,6 +49,7 @@ ROOT = "edge"
 CN_SUFFIX = ".edge-emu"
 DEFAULT_CERTS = "/etc/edge-emu/tls"
 DEFAULT_LISTEN = "tls/0.0.0.0:7447"
+MAX_MESSAGE_BYTES = 64 << 20
 
 PUB = ["put", "delete"]
 
@@ -107,15 +111,41 @@ def role_rules(role: str, p: str, k: int | None = None) -> list[dict]:
     return rules
 
 
-def build(devices: int = 4, system: str = "*", listen: str = DEFAULT_LISTEN, certs: str = DEFAULT_CERTS) -> dict:
+SYSTEM_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")  # a system id is one key chunk (edge_emulator.transport.keys)
+
+
+def system_ids(system: str) -> list[str]:
+    ids = [x.strip() for x in str(system).split(",") if x.strip()]
+    if not ids:
+        raise ValueError("--system needs at least one system id")
+    for x in ids:
+        if not SYSTEM_RE.match(x):
+            raise ValueError(f"bad system id {x!r}: the rules are per system id (letters, digits, '_', '-', '.'); "
+                             "a wildcard would open every system on this router to these identities")
+    return ids
+
+
+def _rules_for(role: str, systems: list[str], k: int | None) -> list[dict]:
+    """The role's rules with the key expressions of every system id."""
+    merged: list[dict] = []
+    for i, sysid in enumerate(systems):
+        for j, r in enumerate(role_rules(role, f"{ROOT}/{sysid}", k)):
+            if i == 0:
+                merged.append(r)
+            else:
+                merged[j]["key_exprs"] += r["key_exprs"]
+    return merged
+
+
+def build(devices: int = 4, system: str = "default", listen: str = DEFAULT_LISTEN, certs: str = DEFAULT_CERTS) -> dict:
     if devices < 0:
         raise ValueError("--devices must be >= 0")
-    p = f"{ROOT}/{system}"
+    systems = system_ids(system)
     rules, subjects, policies = [], [], []
     identities = [("device", k) for k in range(devices)] + [("server", None), ("adapter", None), ("monitor", None)]
     for role, k in identities:
         name = f"device-{k}" if role == "device" else role
-        rs = role_rules(role, p, k)
+        rs = _rules_for(role, systems, k)
         rules += rs
         subjects.append({"id": name, "cert_common_names": [name + CN_SUFFIX]})
         policies.append({"id": name, "subjects": [name], "rules": [r["id"] for r in rs]})
@@ -140,6 +170,9 @@ def build(devices: int = 4, system: str = "*", listen: str = DEFAULT_LISTEN, cer
                     "enable_mtls": True,
                     "close_link_on_expiration": True,
                 },
+                # the largest message accepted from a link (zenoh's default: 1 GiB); a weight
+                # bundle is a few MiB, every other message a few KiB (the processes cap each kind)
+                "rx": {"max_message_size": MAX_MESSAGE_BYTES},
             }
         },
     }
@@ -175,7 +208,8 @@ def render(conf: dict, args: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--devices", type=int, default=4, help="device identities device-0..N-1 (default 4)")
-    ap.add_argument("--system", default="*", help="system id the rules cover (default '*': any)")
+    ap.add_argument("--system", default="default",
+                    help="system id(s) the rules cover, comma separated (default 'default'; no wildcards)")
     ap.add_argument("--listen", default=DEFAULT_LISTEN, help=f"router endpoint (default {DEFAULT_LISTEN})")
     ap.add_argument("--certs", default=DEFAULT_CERTS, help=f"directory of ca.pem/router.pem/router.key (default {DEFAULT_CERTS})")
     ap.add_argument("-o", "--output", type=Path, help="write here (default: stdout)")

@@ -129,6 +129,24 @@ def test_acl_rules_cover_only_keys_of_the_key_space():
     assert n > 20
 
 
+def test_acl_is_generated_per_system_id():
+    """Issue 9 item 13: the rules name the system id(s) given, never a wildcard system; the
+    shipped router.json5 covers only edge/default/."""
+    with pytest.raises(ValueError):
+        mrc.build(devices=2, system="*")
+    for bad in ("**", "$*", "a/b", ""):
+        with pytest.raises(ValueError):
+            mrc.build(devices=2, system=bad)
+    conf = mrc.build(devices=2, system="lab1,lab2")
+    keys = [ke for r in conf["access_control"]["rules"] for ke in r["key_exprs"]]
+    assert {ke.split("/")[1] for ke in keys} == {"lab1", "lab2"}
+    dev0 = next(r for r in conf["access_control"]["rules"] if r["id"] == "device-0:publish")
+    assert "edge/lab1/device/0/features" in dev0["key_exprs"] and "edge/lab2/device/0/features" in dev0["key_exprs"]
+    shipped = as_json(zenoh.Config.from_json5((DEPLOY / "zenoh" / "router.json5").read_text()))
+    shipped_keys = [ke for r in shipped["access_control"]["rules"] for ke in r["key_exprs"]]
+    assert shipped_keys and all(ke.startswith("edge/default/") for ke in shipped_keys)
+
+
 def test_client_tls_template_settings():
     conf = as_json(zenoh.Config.from_file(str(DEPLOY / "zenoh" / "client-tls.json5")))
     assert conf["mode"] == "client"
@@ -235,7 +253,7 @@ def tls_router(certs):
     """The checked-in router config's generator, pointed at the test certificates, run by
     run_router(extra_json5=...) on tls/127.0.0.1."""
     ep = f"tls/127.0.0.1:{free_port()}"
-    conf = mrc.render(mrc.build(devices=2, listen=ep, certs=str(certs)), "test")
+    conf = mrc.render(mrc.build(devices=2, system=KS.system, listen=ep, certs=str(certs)), "test")
     stop, ready = threading.Event(), threading.Event()
     th = threading.Thread(target=run_router, args=(ep, stop),
                           kwargs={"extra_json5": conf, "on_ready": lambda s: ready.set(), "poll_s": 0.05}, daemon=True)
@@ -428,6 +446,24 @@ def read_env(path: Path) -> dict[str, str]:
     return env
 
 
+def unit_env(u: configparser.ConfigParser, instance: str) -> dict[str, str]:
+    """The environment a unit's ExecStart sees: its Environment= (specifiers expanded), then its
+    EnvironmentFile= in order (theirs win), from the example configs of deploy/config/."""
+    env: dict[str, str] = {}
+    for line in u.get("Service", "Environment", fallback="").splitlines():
+        line = line.strip().strip('"').replace("%i", instance)
+        if line:
+            k, _, v = line.partition("=")
+            env[k] = v
+    for path, required in env_files(u):
+        local = CONFIG / Path(path.replace("%i", instance)).name
+        if not local.is_file():
+            assert not required, f"needs {path}: no example {local.relative_to(ROOT)}"
+            continue
+        env.update(read_env(local))
+    return env
+
+
 def systemd_words(cmdline: str, env: dict[str, str], instance: str) -> list[str]:
     """ExecStart= expanded the way systemd does: %i, ${VAR} (one word), $VAR (split on spaces)."""
     words = []
@@ -454,10 +490,11 @@ def test_units_exist_and_have_the_expected_keys():
         exec_start = svc["ExecStart"]
         assert exec_start.startswith("/opt/edge-emu/.venv/bin/edge-emu " + role + " "), exec_start
         files = [p for p, _ in env_files(u)]
+        assert not any("key" in f for f in files), f"{name}: the signing key is never an environment file"
         if role == "router":
-            assert "/etc/edge-emu/key.env" not in files  # the router needs no signing key
-        else:
-            assert "/etc/edge-emu/key.env" in files, f"{name}: EDGE_EMU_KEY comes from key.env"
+            assert "LoadCredential" not in svc  # the router needs no signing key
+        else:  # issue 9 item 14: a systemd credential, readable by this unit only
+            assert svc.get("LoadCredential") == "edge-emu-key:/etc/edge-emu/key", name
             assert svc.get("StateDirectory") == "edge-emu"
         if role == "device":
             assert "--index %i" in exec_start and "/etc/edge-emu/device-%i.env" in files
@@ -477,15 +514,7 @@ def test_unit_command_line_is_valid_for_the_cli(name):
         from click import UsageError
 
     u = read_unit(SYSTEMD / name)
-    env: dict[str, str] = {}
-    for path, required in env_files(u):
-        local = CONFIG / Path(path.replace("%i", "0")).name
-        if local.name == "key.env":
-            local = CONFIG / "key.env.example"
-        if not local.is_file():
-            assert not required, f"{name} needs {path}: no example {local.relative_to(ROOT)}"
-            continue
-        env.update(read_env(local))
+    env = unit_env(u, "0")
     words = systemd_words(u.get("Service", "ExecStart"), env, "0")
     assert "" not in words, f"{name}: an unset ${{VAR}} would pass an empty argument: {words}"
     group = typer.main.get_command(app)
@@ -498,15 +527,63 @@ def test_unit_command_line_is_valid_for_the_cli(name):
             pytest.fail(f"{name}: `{' '.join(words[1:])}` is not a valid command line: {e.format_message()}")
 
 
+def test_shipped_configs_default_to_tls_and_access_control():
+    """Issue 9 item 10: the units, expanded with the shipped configs, run the router on a TLS
+    listener with the mutual-TLS + access-control config, and every other process over TLS with
+    its own identity; nothing is --insecure."""
+    for name, role in UNITS.items():
+        words = systemd_words(read_unit(SYSTEMD / name).get("Service", "ExecStart"), unit_env(read_unit(SYSTEMD / name), "3"), "3")
+        assert "--insecure" not in words and "--insecure-dev-key" not in words, name
+        zc = words[words.index("--zenoh-config") + 1]
+        if role == "router":
+            assert words[words.index("--listen") + 1].startswith("tls/")
+            assert zc == "/etc/edge-emu/zenoh/router.json5"
+        else:
+            assert words[words.index("--connect") + 1].startswith("tls/"), name
+            ident = "device-3" if role == "device" else role
+            assert zc == f"/etc/edge-emu/tls/{ident}.json5", (name, zc)
+    conf = as_json(zenoh.Config.from_json5((DEPLOY / "zenoh" / "router.json5").read_text()))
+    assert conf["access_control"]["enabled"] and conf["transport"]["link"]["tls"]["enable_mtls"]
+
+
+def test_plain_listeners_and_the_dev_key_off_loopback_need_insecure(tmp_path):
+    """Issue 9 item 10: a plain listener off loopback, a TLS router without mutual TLS + access
+    control, a plain client endpoint off loopback and --insecure-dev-key off loopback are refused
+    (exit 2, one line naming --insecure) before anything binds or connects; loopback needs nothing."""
+    from typer.testing import CliRunner
+
+    from edge_emulator.cli import app
+    from edge_emulator.cli.emulator import check_exposure
+
+    run = CliRunner().invoke
+    nock = ["--checkpoint", str(tmp_path / "none")]
+    for args in (["router", "--listen", "tcp/192.0.2.1:7447"],
+                 ["router", "--listen", "tcp/0.0.0.0:7447"],
+                 ["router", "--listen", "tls/192.0.2.1:7447"],  # TLS, but no mTLS / ACL config
+                 ["device", "--index", "0", *nock, "--connect", "tcp/192.0.2.1:7447"],
+                 ["server", *nock, "--connect", "tcp/edge-router.lan:7447"],
+                 ["adapter", *nock, "--connect", "tls/192.0.2.1:7447", "--insecure-dev-key"]):
+        r = run(app, args)
+        assert r.exit_code == 2 and "--insecure" in r.output and "refused" in r.output, (args, r.output)
+    mtls_acl = tmp_path / "router.json5"
+    mtls_acl.write_text((DEPLOY / "zenoh" / "router.json5").read_text())
+    os.environ["EDGE_EMU_ZENOH_CONFIG"] = str(mtls_acl)
+    try:
+        check_exposure("router", ["tls/192.0.2.1:7447"], insecure=False)  # mTLS + ACL: fine
+    finally:
+        del os.environ["EDGE_EMU_ZENOH_CONFIG"]
+    check_exposure("router", ["tcp/127.0.0.1:7447"], insecure=False)
+    check_exposure("device", ["tcp/127.0.0.1:7447", "tcp/[::1]:7447"], insecure=False, insecure_dev_key=True)
+    check_exposure("device", ["tcp/192.0.2.1:7447"], insecure=True, insecure_dev_key=True)  # explicitly allowed
+
+
 def test_example_configs_are_env_files():
     names = {p.name for p in CONFIG.iterdir()}
-    assert {"edge-emu.env", "key.env.example", "router.env", "device.env", "server.env", "adapter.env"} <= names
+    assert {"edge-emu.env", "router.env", "device.env", "server.env", "adapter.env"} <= names
     for p in CONFIG.iterdir():
         env = read_env(p)
         assert env or p.name.startswith("device-"), p.name
-    assert read_env(CONFIG / "key.env.example")["EDGE_EMU_KEY"].startswith("hex:REPLACE")  # never a real key
-    # the example key must not be usable as a key by accident (load_key would accept any >= 16 bytes)
-    assert "REPLACE" in read_env(CONFIG / "key.env.example")["EDGE_EMU_KEY"]
+        assert "EDGE_EMU_KEY" not in env, f"{p.name}: the signing key is a credential file, not a setting"
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
@@ -588,7 +665,7 @@ def test_emulator_processes_over_mtls_with_access_control(certs, builtin_small, 
     r = subprocess.run(["bash", str(GEN_CERTS), "-o", str(tls4), "-n", str(K), "-d", "2"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     ep = f"tls/127.0.0.1:{free_port()}"
-    (tls4 / "router-acl.json5").write_text(mrc.render(mrc.build(devices=K, listen=ep, certs=str(tls4)), "test"))
+    (tls4 / "router-acl.json5").write_text(mrc.render(mrc.build(devices=K, system="default", listen=ep, certs=str(tls4)), "test"))
     classes = list(MultiDomainImageFolder(builtin_small).classes)
     cfg = SystemConfig(num_classes=len(classes), classes=classes, num_devices=K, backbone="resnet18", weights="none",
                        snr_db=[10.0] * K)

@@ -271,15 +271,15 @@ def test_emulator_processes_in_separate_namespaces(lab, builtin_small, tmp_path)
     def log_of(name: str) -> str:
         return (logs / f"{name}.log").read_text(errors="replace")[-3000:]
 
-    router = spawn("router", lab.router_ns, ["router", "--listen", ep])
+    router = spawn("router", lab.router_ns, ["router", "--listen", ep, "--insecure"])
     end = time.monotonic() + 60
     while "listening" not in log_of("router"):
         assert router.poll() is None and time.monotonic() < end, f"router did not start: {log_of('router')}"
         time.sleep(0.1)
     server_stats = tmp_path / "server.json"
-    server = spawn("server", lab.hosts[K], ["server", "--checkpoint", str(ckpt), "--connect", ep,
+    server = spawn("server", lab.hosts[K], ["server", "--checkpoint", str(ckpt), "--connect", ep, "--insecure",
                                             "--stats", str(server_stats)])
-    devices = [spawn(f"device-{k}", lab.hosts[k], ["device", "--checkpoint", str(ckpt), "--index", str(k), "--connect", ep,
+    devices = [spawn(f"device-{k}", lab.hosts[k], ["device", "--checkpoint", str(ckpt), "--index", str(k), "--connect", ep, "--insecure",
                                     "--data", str(builtin_small), "--domain", "clutter", "--fps", "4", "--t0", t0,
                                     "--duration", str(DURATION), "--wait-peers", "60", "--offer-every", "0",
                                     "--stats", str(tmp_path / f"device-{k}.json")])

@@ -13,11 +13,15 @@ from ._app import app, console, err_console, friendly, print_table
 DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image>; default: the data the checkpoint was trained on"
 CONNECT_HELP = "Router endpoint(s) to connect to, e.g. tcp/10.0.0.1:7447 (default tcp/127.0.0.1:7447)"
 ZENOH_CONFIG_HELP = "Extra Zenoh settings (a json5 config file, e.g. mutual TLS from deploy/gen-certs.sh); default: $EDGE_EMU_ZENOH_CONFIG"
-KEY_HELP = "Weight-signing key (hex:<hex> | text:<text> | bare); default: $EDGE_EMU_KEY"
+KEY_HELP = "Weight-signing key (hex:<hex> | text:<text> | bare); visible in the process list: prefer --key-file"
+KEY_FILE_HELP = ("File holding the weight-signing key (mode 0600); default: the systemd credential edge-emu-key "
+                 "(LoadCredential=), then $EDGE_EMU_KEY_FILE, then $EDGE_EMU_KEY")
 CLOCK_FPS_HELP = "The devices' frame clock: frames per second (with --t0); default: the clock a majority of the devices announce"
 CLOCK_T0_HELP = "The devices' frame clock: unix time of frame 0 (with --fps)"
 STATE_FILE_HELP = ("Persist the highest model version this process accepted here (fsynced): after a restart it "
                    "refuses older (replayed) bundles and commits")
+INSECURE_HELP = ("Allow a plain (unencrypted, unauthenticated) endpoint off loopback, a router without mutual TLS "
+                 "and access control off loopback, and --insecure-dev-key off loopback")
 FRAME_WINDOW_HELP = "Refuse frame ids more than this many seconds from the frame clock (implausible_frame)"
 
 
@@ -33,6 +37,55 @@ def _setup(role: str, pid: str, verbose: bool, zenoh_config: Optional[Path] = No
     setup_process_logging(role, pid, verbose)
 
 
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.split("%")[0]).is_loopback
+    except ValueError:
+        return False  # a host name: anywhere
+
+
+def check_exposure(role: str, endpoints: list[str], *, insecure: bool, insecure_dev_key: bool = False) -> None:
+    """Refuse (``ValueError``, one line) what would expose the system off loopback without
+    ``--insecure``: a plain (tcp/udp) endpoint, a router listening without mutual TLS and access
+    control (in its ``--zenoh-config``), the public built-in dev key. Loopback-only runs (``up``,
+    the tests) need nothing."""
+    from ..emulator.common import zenoh_extra_json5
+    from ..transport import parse_endpoint
+
+    eps = [parse_endpoint(e) for e in (endpoints or ["tcp/127.0.0.1:7447"])]
+    exposed = [e for e in eps if not _is_loopback(e.host)]
+    if not exposed:
+        return
+    problems = []
+    plain = [str(e) for e in exposed if e.proto not in ("tls", "quic")]
+    if plain:
+        problems.append(f"plain endpoint {plain[0]} (use tls/...)")
+    if role == "router" and not plain:
+        import json
+
+        import zenoh
+
+        extra = zenoh_extra_json5()
+        conf = json.loads(str(zenoh.Config.from_json5(extra))) if extra else {}
+        mtls = ((conf.get("transport") or {}).get("link") or {}).get("tls", {}).get("enable_mtls") is True
+        acl = (conf.get("access_control") or {}).get("enabled") is True
+        if not (mtls and acl):
+            problems.append("a router without mutual TLS and access control (--zenoh-config deploy/zenoh/router.json5)")
+    if insecure_dev_key:
+        problems.append("--insecure-dev-key (anyone can sign rollouts with it)")
+    if not problems:
+        return
+    where = ", ".join(str(e) for e in exposed)
+    if not insecure:
+        raise ValueError(f"{role} on {where} (off loopback) with {'; '.join(problems)}: refused; pass --insecure "
+                         "to allow it on an isolated network")
+    logging.getLogger(__name__).warning("INSECURE (--insecure): %s on %s with %s", role, where, "; ".join(problems))
+
+
 def _errors():
     from ..transport import TransportError
 
@@ -46,6 +99,7 @@ def router(
     system: str = typer.Option("default", "--system", help="System id (key prefix edge/<system>)"),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZENOH_CONFIG_HELP),
+    insecure: bool = typer.Option(False, "--insecure", help=INSECURE_HELP),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Run the Zenoh router of the emulator (a Python session in router mode)."""
@@ -54,6 +108,7 @@ def router(
 
     _setup("router", "0", verbose, zenoh_config)
     parse_endpoint(listen)
+    check_exposure("router", [listen], insecure=insecure)
     ks = KeySpace(system)
     rt = ProcessRuntime("router", "0", ks, parent_pid=parent_pid)
     rt.install_signals()
@@ -90,21 +145,25 @@ def device(
     wait_peers: float = typer.Option(60.0, "--wait-peers", help="Seconds to wait for all devices and the server before streaming"),
     duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds of streaming"),
     key: Optional[str] = typer.Option(None, "--key", help=KEY_HELP),
+    key_file: Optional[Path] = typer.Option(None, "--key-file", help=KEY_FILE_HELP),
     insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write this process's counters to a JSON file"),
     state_file: Optional[Path] = typer.Option(None, "--state-file", help=STATE_FILE_HELP),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZENOH_CONFIG_HELP),
+    insecure: bool = typer.Option(False, "--insecure", help=INSECURE_HELP),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Run device k: replay the target stream, encode view k, send it over its link."""
     from ..device.main import DeviceOptions, run_device
 
     _setup("device", str(index), verbose, zenoh_config)
+    check_exposure("device", list(connect), insecure=insecure, insecure_dev_key=insecure_dev_key)
     if fps <= 0:
         raise ValueError(f"--fps must be > 0, got {fps}")
     try:
         run_device(DeviceOptions(checkpoint=checkpoint, index=index, connect=list(connect), system=system, key=key,
+                                 key_file=key_file,
                                  data=data, domain=domain, max_per_class=max_per_class,
                                  builtin_per_class=builtin_per_class, fps=fps, t0=t0, snr=snr,
                                  offer_every=offer_every, seed=seed, parent_pid=parent_pid, stats=stats,
@@ -125,21 +184,25 @@ def server(
     t0: Optional[float] = typer.Option(None, "--t0", help=CLOCK_T0_HELP),
     frame_window: float = typer.Option(30.0, "--frame-window", help=FRAME_WINDOW_HELP),
     key: Optional[str] = typer.Option(None, "--key", help=KEY_HELP),
+    key_file: Optional[Path] = typer.Option(None, "--key-file", help=KEY_FILE_HELP),
     insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write this process's counters to a JSON file"),
     state_file: Optional[Path] = typer.Option(None, "--state-file", help=STATE_FILE_HELP),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZENOH_CONFIG_HELP),
+    insecure: bool = typer.Option(False, "--insecure", help=INSECURE_HELP),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Run the edge server: align the K views of each frame, decode, publish predictions and SNR estimates."""
     from ..server.main import ServerOptions, run_server
 
     _setup("server", "0", verbose, zenoh_config)
+    check_exposure("server", list(connect), insecure=insecure, insecure_dev_key=insecure_dev_key)
     if deadline_ms <= 0:
         raise ValueError(f"--deadline-ms must be > 0, got {deadline_ms}")
     try:
         run_server(ServerOptions(checkpoint=checkpoint, connect=list(connect), system=system, key=key,
+                                 key_file=key_file,
                                  deadline_ms=deadline_ms, parent_pid=parent_pid, stats=stats,
                                  insecure_dev_key=insecure_dev_key, fps=fps, t0=t0, frame_window_s=frame_window,
                                  state_file=state_file))
@@ -167,11 +230,13 @@ def adapter(
     t0: Optional[float] = typer.Option(None, "--t0", help=CLOCK_T0_HELP),
     frame_window: float = typer.Option(30.0, "--frame-window", help=FRAME_WINDOW_HELP),
     key: Optional[str] = typer.Option(None, "--key", help=KEY_HELP),
+    key_file: Optional[Path] = typer.Option(None, "--key-file", help=KEY_FILE_HELP),
     insecure_dev_key: bool = typer.Option(False, "--insecure-dev-key", help="Without a key, use the built-in INSECURE dev key"),
     no_fsync: bool = typer.Option(False, "--no-fsync", hidden=True),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write this process's counters to a JSON file"),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZENOH_CONFIG_HELP),
+    insecure: bool = typer.Option(False, "--insecure", help=INSECURE_HELP),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Run the adaptation service: collect unlabeled target features, run DASEIN, roll the new weights out."""
@@ -180,6 +245,7 @@ def adapter(
     from ..config import parse_snr
 
     _setup("adapter", "0", verbose, zenoh_config)
+    check_exposure("adapter", list(connect), insecure=insecure, insecure_dev_key=insecure_dev_key)
     if adapt_after < 1:
         raise ValueError(f"--adapt-after must be >= 1, got {adapt_after}")
     if not ack_timeout > 0:
@@ -187,7 +253,7 @@ def adapter(
     k = int(read_config(checkpoint)["system"]["num_devices"])
     try:
         run_adapter(AdapterOptions(checkpoint=checkpoint, connect=list(connect), state_dir=state_dir, system=system,
-                                   key=key, adapt_after=adapt_after,
+                                   key=key, key_file=key_file, adapt_after=adapt_after,
                                    snr_target=parse_snr(snr_target, k) if snr_target else None, epochs=epochs,
                                    finetune_epochs=finetune_epochs, batch_size=batch_size, seed=seed, margin_s=margin,
                                    parent_pid=parent_pid, stats=stats, insecure_dev_key=insecure_dev_key, data=data,
