@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -66,7 +67,7 @@ def make_adapter(state_dir: Path, system: EdgeInferenceSystem, system_id: str = 
     src = FeatureSet(torch.randn(12, K, A_IN), torch.arange(12) % C, "src", system.cfg.classes)
     clock = kw.pop("clock", None) or FrameClock(fps=10.0, t0=time.time() - 1000.0)
     return AdapterCore(system, src, state_dir, key=KEY, rejects=RejectCounter(), adapt_after=3, clock=clock,
-                       frame_window_s=10.0, system_id=system_id, **kw)
+                       frame_window_s=kw.pop("frame_window_s", 10.0), system_id=system_id, **kw)
 
 
 def rollout(core, seed: int, frame: int = 100) -> tuple[int, dict[str, bytes], bytes]:
@@ -202,3 +203,174 @@ def test_a_lost_state_file_never_reuses_a_version_and_parties_refuse_a_conflict(
     assert _reason(wiped.on_status, status("device", "0", **vm.status()), "device", "0") == "ack_sha_mismatch"
     core2.close()
     wiped.close()
+
+
+# --------------------------------------------------------------------------- 6. a restarted party re-polls
+def _tiny_dataset(root: Path) -> Path:
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    for domain in ("src", "tgt"):
+        for cls in ("a", "b"):
+            d = root / domain / cls
+            d.mkdir(parents=True)
+            Image.fromarray(rng.integers(0, 255, (224, 224, 3), dtype=np.uint8)).save(d / "0.png")
+    return root
+
+
+@pytest.mark.slow
+def test_a_device_restarted_while_the_adapter_is_down_reaches_the_current_version(tmp_path):
+    """v1 is committed; the adaptation service is down; device 0 (a real `edge-emu device`
+    process) restarts and streams on v0. Within 5 s of the adaptation service's return it runs
+    v1, with the bundle the service signed for it."""
+    import zenoh
+
+    from edge_emulator.adapter.main import rollout_query_handler
+    from edge_emulator.cache import FeatureSet
+    from edge_emulator.checkpoint import load_checkpoint, save_checkpoint
+    from edge_emulator.emulator.common import rollout_all
+    from edge_emulator.emulator.procs import Child, child_env
+    from edge_emulator.transport import KeySpace, ZenohConfig, decode, free_port, open_session, safe_callback
+    from edge_emulator.adapter.core import AdapterCore
+
+    data = _tiny_dataset(tmp_path / "data")
+    torch.manual_seed(0)
+    cfg = SystemConfig(num_classes=2, classes=["a", "b"], num_devices=4, backbone="resnet18", weights="none",
+                       feature_dim=512, cr=0.0625, snr_db=[10.0] * 4)
+    ckpt = save_checkpoint(tmp_path / "ckpt", EdgeInferenceSystem(cfg, None), extra={"source": "src"})
+    base, _ = load_checkpoint(ckpt, with_extractor=False)
+    new, _ = load_checkpoint(ckpt, with_extractor=False)
+    with torch.no_grad():
+        for p in new.parameters():
+            p.add_(0.01)
+    ks = KeySpace("repoll")
+    src = FeatureSet(torch.randn(4, 4, 512), torch.arange(4) % 2, "src", ["a", "b"])
+    core = AdapterCore(base, src, tmp_path / "adapter", key=KEY, rejects=RejectCounter(), adapt_after=3,
+                       system_id=ks.system)
+    v = core.make_rollout(new, {"snr_target": [0.0] * 4, "n_target": 3})
+    core.commit(v, 100)
+    core.finish(v, time.time())
+    want = core.st["rollouts"][v]["sha256"]["device/0"]
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    seen: dict = {}
+    with open_session(ZenohConfig(mode="router", listen=[ep])) as _router, \
+            open_session(ZenohConfig(connect=[ep])) as obs:
+        def on_status(sample) -> None:
+            m = decode(sample.payload, "status")
+            seen.update(m, t_seen=time.time())
+
+        sub = obs.declare_subscriber(f"{ks.prefix}/status/device/0", safe_callback(on_status, RejectCounter()))
+        dev = Child("device-0", ["device", "--checkpoint", str(ckpt), "--index", "0", "--connect", ep, "--system",
+                                 ks.system, "--data", str(data), "--domain", "tgt", "--fps", "2",
+                                 "--t0", str(float(int(time.time()))), "--wait-peers", "0", "--offer-every", "0",
+                                 "--state-file", str(tmp_path / "device-0.json")],
+                    tmp_path / "device-0.log", child_env(KEY.hex())).start()
+        try:
+            def wait(pred, timeout):
+                end = time.monotonic() + timeout
+                while time.monotonic() < end and dev.alive():
+                    if pred():
+                        return True
+                    time.sleep(0.05)
+                return pred()
+
+            # the device is up and streaming on v0: the adapter is down, nothing to catch up with
+            assert wait(lambda: seen.get("state") == "streaming" and seen.get("frame") is not None, 600), dev.tail()
+            time.sleep(3.0)
+            assert seen["version"] == 0
+            # the adaptation service comes back (its queryable, its token, its status)
+            q = obs.declare_queryable(rollout_all(ks), safe_callback(rollout_query_handler(core, ks), RejectCounter()))
+            token = obs.liveliness().declare_token(ks.alive("adapter", "0"))
+            t_back = time.time()
+            obs.put(ks.adapter_status(), encode("adapter_status", state="committed", version=v, t=t_back),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+            assert wait(lambda: seen.get("version") == v, 30), dev.tail()
+            took = seen["t_seen"] - t_back
+            assert seen["active_sha"] == want
+            assert took < 5.0, f"v{v} reached {took:.1f} s after the adapter's return"
+            print(f"device 0 on v{v} {took:.2f} s after the adapter's return")
+            token.undeclare()
+            q.undeclare()
+        finally:
+            dev.stop(20)
+            sub.undeclare()
+    core.close()
+
+
+# --------------------------------------------------------------------------- 11. clock skew
+def test_clock_skew_is_measured_from_frame_ids_warned_and_sizes_the_switch_margin(tmp_path, base_system, caplog):
+    import logging
+
+    from edge_emulator.emulator.common import FrameClock
+
+    clock = FrameClock(fps=10.0, t0=time.time() - 1000.0)
+    core = make_adapter(tmp_path / "adapter", base_system, clock=clock, frame_window_s=60.0)
+    try:
+        now = time.time()
+        plain = core.switch_frame(0.5, now=now)
+        assert plain == clock.frame_at(now) + 1 + 5  # no skew known: the configured 0.5 s
+        with caplog.at_level(logging.WARNING, logger="edge_emulator.adapter.core"):
+            for k in range(3):  # in step: their last frame is a little behind the adapter's clock
+                core.on_status(status("device", str(k), frame=clock.frame_at(now) - 1), "device", str(k), now=now)
+            core.on_status(status("server", "0", frame=clock.frame_at(now) - 4), "server", "0", now=now)
+            assert not caplog.records
+            # device 3's host clock runs 2 s ahead: so do its frame ids
+            for dt in (0.0, 0.5, 1.0):
+                core.on_status(status("device", "3", frame=clock.frame_at(now + dt + 2.0) - 1), "device", "3",
+                               now=now + dt)
+        off = core.clock_offsets()
+        assert off["device/3"] == pytest.approx(2.0, abs=0.3), off  # a lower bound: within a frame and a report
+        assert all(-0.6 < off[f"device/{k}"] < 0.05 for k in range(3)) and off["server"] < 0, off
+        assert [r for r in caplog.records if "device/3" in r.getMessage() and "ahead" in r.getMessage()]
+        assert len(caplog.records) == 1  # once, not on every report
+        sf = core.switch_frame(0.5, now=now + 1.0)
+        # the margin grew by device 3's lead: its frame F is still ahead of it when the commit lands
+        assert sf >= clock.frame_at(now + 1.0 + 1.8 + 0.5) > plain + 10
+        # and it is bounded: a party claiming a 25 s lead cannot push the switch beyond 10 s
+        core.on_status(status("device", "2", frame=clock.frame_at(now + 25.0)), "device", "2", now=now)
+        assert core.switch_frame(0.5, now=now) <= clock.frame_at(now) + 1 + 100
+    finally:
+        core.close()
+
+
+# --------------------------------------------------------------------------- 12. the SNR estimate
+def test_snr_estimate_is_clamped_and_outliers_are_rejected(tmp_path, base_system):
+    """One device sending high-power finite features does not steer the estimate anywhere: views
+    no link could produce are left out (counted), the estimate is clamped to -20..40 dB; the
+    adapter clamps the server's estimates too and uses the median of the recent ones."""
+    from edge_emulator.server.core import ServerCore
+
+    system = base_system
+    a = system.cfg.a_out
+    srv = ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=RejectCounter(), deadline_s=0.05)
+    rng = np.random.default_rng(0)
+    t = time.time()
+    for fr in range(120):
+        for k in range(K):
+            z = rng.standard_normal(a) * math.sqrt(1.0 + 1.0)  # 0 dB
+            if k == 1:
+                z = np.full(a, 1e3)  # power 1e6: -60 dB if taken at face value
+            srv.on_features(encode("features", frame=fr, device=k, version=0, t_capture=t, t_send=t,
+                                   z=z.astype(np.float32), label=None), k)
+    est = srv.snr_estimates()
+    assert est[1] is None and srv.counters["snr_outliers"] == 120  # never taken
+    assert all(abs(est[k]) < 2.5 for k in (0, 2, 3)), est  # (a_out = 8 samples per view: a noisy estimate)
+    for fr in range(120, 160):  # just under the outlier bound: clamped at -20 dB, not -22
+        srv.on_features(encode("features", frame=fr, device=1, version=0, t_capture=t, t_send=t,
+                               z=np.full(a, math.sqrt(160.0), np.float32), label=None), 1)
+    assert srv.snr_estimates()[1] == pytest.approx(-20.0)
+    # the adapter: a compromised estimate is clamped, one spike is ignored (median of the recent ones)
+    core = make_adapter(tmp_path / "adapter", system)
+    try:
+        for _ in range(9):
+            core.on_snr(encode("snr", t=time.time(), snr_db=[5.0, 5.0, 5.0, 5.0]))
+        core.on_snr(encode("snr", t=time.time(), snr_db=[5.0, -500.0, 5.0, 200.0]))
+        assert core.target_snr() == ([5.0, 5.0, 5.0, 5.0], "server estimate")
+        for _ in range(20):
+            core.on_snr(encode("snr", t=time.time(), snr_db=[5.0, -500.0, 5.0, 80.0]))
+        snr, _ = core.target_snr()
+        assert snr == [5.0, -20.0, 5.0, 40.0]  # clamped, however often it is sent
+        assert core.rejects["snr_clamped"] >= 21
+    finally:
+        core.close()

@@ -17,6 +17,11 @@
   one of the bundle the adapter signed for that party (``ack_sha_mismatch``). The switch frame of
   a commit comes from the adapter's own frame clock (given, or adopted from a strict majority
   of the devices, :class:`~edge_emulator.emulator.clock.ClockVote`), never from a single report;
+* measures how far each party's clock runs ahead of its own from the frame ids in their status
+  messages (:meth:`AdapterCore.clock_offsets`), warns above ``skew_warn_s`` and adds the largest
+  lead to the switch margin (at most ``MAX_MARGIN_S``);
+* bounds the step-2 SNR: every estimate of the edge server is clamped into ``SNR_RANGE_DB`` and
+  the SNR used is, per device, the median of the last ``SNR_HISTORY`` estimates;
 * holds the labeled source feature cache (the checkpoint's source domain through
   :func:`edge_emulator.pipeline.domain_features`);
 * once ``adapt_after`` complete target samples are in, runs DASEIN (:func:`.dasein.adapt_system`:
@@ -40,6 +45,7 @@ import os
 import secrets
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +63,10 @@ from .store import LEGACY_FILE, OFFERS_FILE, OfferStore, StoreFull, StoreWriteEr
 log = logging.getLogger(__name__)
 
 MAX_STATUSES = 64  # non-device parties whose last status the adapter keeps (the oldest report goes first)
+SKEW_WARN_S = 0.25  # a party whose frame ids run this far ahead of the adapter's clock is warned about
+MAX_MARGIN_S = 10.0  # the switch margin never grows beyond this (a party further ahead switches late)
+SNR_RANGE_DB = (-20.0, 40.0)  # an SNR estimate is clamped into this range
+SNR_HISTORY = 15  # the step-2 SNR is the median of the last estimates per device (one spike is ignored)
 
 
 def _party_file(party: str) -> str:
@@ -82,7 +92,8 @@ class AdapterCore:
                  adapt_after: int = 200, snr_target: list[float] | None = None, adapt_kw: dict | None = None,
                  fsync: bool = True, clock: FrameClock | None = None, frame_window_s: float = 30.0,
                  max_samples: int | None = None, max_incomplete: int = 1024,
-                 incomplete_max_age_s: float = 120.0, system_id: str = "default") -> None:
+                 incomplete_max_age_s: float = 120.0, system_id: str = "default",
+                 skew_warn_s: float = SKEW_WARN_S) -> None:
         self.system = system
         # what every bundle and commit is bound to: this deployment's system id and base checkpoint
         self.system_id = system_id
@@ -112,6 +123,10 @@ class AdapterCore:
         self.window: FrameWindow | None = FrameWindow(clock, frame_window_s) if clock is not None else None
         self.clock_vote = ClockVote(self.K)
         self.statuses: dict[tuple[str, str], dict] = {}
+        self.skew_warn_s = float(skew_warn_s)
+        self._leads: dict[str, deque] = {}  # party -> recent (frame time - receive time) samples
+        self._warned_skew: set[str] = set()
+        self._snr_hist: deque = deque(maxlen=SNR_HISTORY)
         self.snr_est: list[float] | None = None
         self.snr_est_t = 0.0
         self.progress = 0.0
@@ -159,7 +174,7 @@ class AdapterCore:
 
     # -- inputs ------------------------------------------------------------------------------
     def on_offer(self, payload: Any, key_device: int | None = None) -> bool:
-        msg = decode(payload, "offer")
+        msg = decode(payload, "offer", max_bytes=4 * self.a_in + 2048)  # f: a_in floats, checked before copying
         k, frame, version = msg["device"], msg["frame"], msg["version"]
         if not 0 <= k < self.K:
             raise WireError("unknown_device", f"device {k} is not one of the {self.K} devices")
@@ -233,6 +248,8 @@ class AdapterCore:
                     raise WireError("implausible_frame", f"{key_role}/{key_id} reports frame {msg['frame']}, "
                                     f"the clock is at {cur}")
         party = self._party(key_role, key_id)
+        if party is not None and msg.get("frame") is not None and win is not None:
+            self._note_lead(party, win.clock.time_of(msg["frame"]) - now)
         if party is not None:  # an acknowledgement must name the bundle the adapter signed
             sha = lambda v: self.st["rollouts"].get(v, {}).get("sha256", {}).get(party)  # noqa: E731
             if msg["version"] > 0 and msg.get("active_sha") != sha(msg["version"]):
@@ -265,13 +282,38 @@ class AdapterCore:
 
     def switch_frame(self, margin_s: float, now: float | None = None) -> int | None:
         """The commit's switch frame: ``margin_s`` seconds (and at least 2 frames) ahead of the
-        adapter's frame clock; None while the adapter has no clock."""
+        adapter's frame clock, plus the largest lead of a party's clock (:meth:`clock_offsets`),
+        at most ``MAX_MARGIN_S`` in all; None while the adapter has no clock."""
         win = self.clock()
         if win is None:
             return None
         now = time.time() if now is None else now
         fps = win.clock.fps
-        return win.now_frame(now) + 1 + int(math.ceil(max(2.0, margin_s * fps)))
+        lead = max([0.0, *self.clock_offsets().values()])
+        margin = min(margin_s + lead, max(margin_s, MAX_MARGIN_S))
+        return win.now_frame(now) + 1 + int(math.ceil(max(2.0, margin * fps)))
+
+    def _note_lead(self, party: str, lead: float) -> None:
+        """One sample of how far ``party``'s frame ids run ahead of the adapter's clock: its last
+        frame's capture time on the shared clock minus when its report arrived. The frame was
+        captured before the report was sent, so each sample is a lower bound of the party's
+        lead; the estimate is the largest of the recent ones."""
+        with self._lock:
+            d = self._leads.setdefault(party, deque(maxlen=20))
+            d.append(float(lead))
+            est = max(d)
+        if est > self.skew_warn_s and party not in self._warned_skew:
+            self._warned_skew.add(party)
+            log.warning("%s runs %.2f s ahead of the adapter's clock (threshold %.2f s): check NTP on its host; "
+                        "the switch margin grows by that much (at most %g s)", party, est, self.skew_warn_s, MAX_MARGIN_S)
+        elif est <= self.skew_warn_s / 2:
+            self._warned_skew.discard(party)
+
+    def clock_offsets(self) -> dict[str, float]:
+        """Per party (``server``, ``device/<k>``), how far its clock runs ahead of the adapter's
+        (seconds; negative: behind, or its reports arrive late), from its reported frame ids."""
+        with self._lock:
+            return {p: max(d) for p, d in self._leads.items() if d}
 
     def on_snr(self, payload: Any) -> None:
         msg = decode(payload, "snr")
@@ -280,8 +322,18 @@ class AdapterCore:
             raise WireError("wrong_shape", f"{len(est)} SNR values for {self.K} devices")
         if any(math.isinf(e) for e in est):
             raise WireError("non_finite", "infinite SNR estimate")
+        lo, hi = SNR_RANGE_DB
+        clamped = [e if math.isnan(e) else min(hi, max(lo, float(e))) for e in est]  # NaN: no estimate
+        if any(not math.isnan(e) and not lo <= e <= hi for e in est):
+            self.rejects.inc("snr_clamped")  # counted, not refused: the estimate is kept, bounded
         with self._lock:
-            self.snr_est, self.snr_est_t = [float(e) for e in est], time.time()
+            self._snr_hist.append(clamped)
+            # per device, the median of the recent estimates: one outlying report moves nothing
+            med = []
+            for k in range(self.K):
+                vals = sorted(h[k] for h in self._snr_hist if not math.isnan(h[k]))
+                med.append(vals[len(vals) // 2] if vals else float("nan"))
+            self.snr_est, self.snr_est_t = med, time.time()
 
     def ready(self) -> bool:
         return self.state == "collecting" and self.st["version"] == 0 and self.store.num_complete >= self.adapt_after

@@ -22,10 +22,13 @@
 * **SNR.** Each device's link SNR is estimated from the received power: the compressor sends
   unit average power per sample, so ``E|z_hat|^2 = 1 + sigma^2`` and
   ``SNR_est = -10 log10(P_rx - 1)``. ``P_rx`` is a trimmed mean of the per-view powers over a
-  sliding window (robust to outliers), the estimate capped at ``max_snr_db``. The digital link's
+  sliding window (robust to outliers), the estimate clamped into ``[min_snr_db, max_snr_db]``
+  (-20 .. 40 dB); a view whose power no link within that range can produce (beyond 4 x (1 +
+  10^2)) is left out of the estimate and counted (``snr_outliers``). The digital link's
   output is demodulated and de-quantised, so its power says nothing about the noise: no
   estimate (None) there.
-* **Refusals** (counted by reason in ``rejects``): undecodable envelopes, ``unknown_device``,
+* **Refusals** (counted by reason in ``rejects``): undecodable envelopes, ``too_large`` (a
+  ``features`` payload beyond ``a_out`` float32 and its fields, refused before it is copied), ``unknown_device``,
   ``device_mismatch`` (key and envelope disagree), ``wrong_shape``, ``non_finite``,
   ``unknown_version``, ``duplicate_view``, ``implausible_frame``, ``no_clock``; for device
   status messages ``status_mismatch`` (payload and key disagree) and ``implausible_clock``.
@@ -86,13 +89,23 @@ class SnrEstimator:
     window: int = 128
     trim: float = 0.1
     max_snr_db: float = 40.0
+    min_snr_db: float = -20.0
     _p: list = field(default_factory=list)
+    outliers: int = 0
 
     def __post_init__(self) -> None:
         self._p = [deque(maxlen=self.window) for _ in range(self.num_devices)]
+        # a unit-power signal at min_snr_db receives 1 + 10^(-min/10); four times that is no channel
+        self.max_power = 4.0 * (1.0 + 10 ** (-self.min_snr_db / 10))
 
-    def add(self, k: int, p_rx: float) -> None:
+    def add(self, k: int, p_rx: float) -> bool:
+        """File one view's received power; False (an outlier, counted, not used) when no link
+        within ``min_snr_db`` could produce it, or it is not finite."""
+        if not (math.isfinite(p_rx) and 0.0 <= p_rx <= self.max_power):
+            self.outliers += 1
+            return False
         self._p[k].append(p_rx)
+        return True
 
     def estimate(self, k: int) -> float | None:
         w = self._p[k]
@@ -104,7 +117,7 @@ class SnrEstimator:
         excess = p - 1.0
         if excess <= 10 ** (-self.max_snr_db / 10):
             return self.max_snr_db
-        return float(min(self.max_snr_db, -10.0 * math.log10(excess)))
+        return float(min(self.max_snr_db, max(self.min_snr_db, -10.0 * math.log10(excess))))
 
     def all(self) -> list[float | None]:
         return [self.estimate(k) for k in range(self.num_devices)]
@@ -118,6 +131,7 @@ class ServerCore:
         self.cfg = cfg
         self.K, self.a_out, self.C = cfg.num_devices, cfg.a_out, cfg.num_classes
         self.deadline_s = float(deadline_s)
+        self.max_features_bytes = 4 * self.a_out + 2048  # z (a_out float32) + the other fields, checked before copying
         self.rejects = rejects
         self.max_open = int(max_open)
         self.frame_window_s = float(frame_window_s)
@@ -141,7 +155,8 @@ class ServerCore:
         self._done_heap: list[int] = []  # min-heap over _done (lazy deletion): the smallest done frame
         self._forgotten: int | None = None  # the largest frame evicted from _done
         self.max_frame: int | None = None
-        self.counters = {"views": 0, "decoded": 0, "incomplete": 0, "mismatched": 0, "late_views": 0}
+        self.counters = {"views": 0, "decoded": 0, "incomplete": 0, "mismatched": 0, "late_views": 0,
+                         "snr_outliers": 0}
         self.last_decoded: int | None = None
 
     # -- liveliness --------------------------------------------------------------------------
@@ -195,7 +210,7 @@ class ServerCore:
     def on_features(self, payload: Any, key_device: int | None = None, t_recv: float | None = None) -> None:
         """Validate one ``features`` envelope and file it; raises WireError on refusal."""
         t_recv = time.time() if t_recv is None else t_recv
-        msg = decode(payload, "features")
+        msg = decode(payload, "features", max_bytes=self.max_features_bytes)
         k, frame, version = msg["device"], msg["frame"], msg["version"]
         if not 0 <= k < self.K:
             raise WireError("unknown_device", f"device {k} is not one of the {self.K} devices")
@@ -242,8 +257,8 @@ class ServerCore:
             self.counters["views"] += 1
             if self.max_frame is None or frame > self.max_frame:
                 self.max_frame = frame
-            if self.snr is not None:
-                self.snr.add(k, float(np.mean(z.astype(np.float64) ** 2)))
+            if self.snr is not None and not self.snr.add(k, float(np.mean(z.astype(np.float64) ** 2))):
+                self.counters["snr_outliers"] += 1
             if self._complete(s):
                 self.ready.append(frame)
                 self._cond.notify()
