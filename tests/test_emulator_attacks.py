@@ -669,3 +669,136 @@ def test_liveliness_tracker_and_monitor_are_bounded():
     srv = ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=RejectCounter())
     srv.set_alive(10 ** 9, True)  # an invented device id is not tracked
     assert srv.alive == set()
+
+
+# --------------------------------------------------------------------------- 9. oversized messages
+def _peak_during(fn) -> tuple[int, BaseException | None]:
+    import tracemalloc
+
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    err = None
+    try:
+        fn()
+    except BaseException as e:  # noqa: BLE001
+        err = e
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return peak, err
+
+
+def test_oversized_messages_are_refused_before_they_are_copied(tmp_path):
+    """A 64 MiB ``z`` (bytes, or a zenoh ZBytes) at the server, a 64 MiB ``f`` at the adapter and
+    a bundle far beyond its party's tensors: each refused as ``too_large`` with under 1 MiB
+    allocated on the way (nothing copied); a right-sized message still passes."""
+    import zenoh
+
+    from edge_emulator.adapter.core import AdapterCore
+    from edge_emulator.cache import FeatureSet
+    from edge_emulator.emulator.versioning import VersionManager
+    from edge_emulator.server.core import ServerCore
+
+    system = make_system()
+    srv = ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=RejectCounter(), deadline_s=0.05)
+    big = feat(1000, 0, np.zeros(16 << 20, np.float32))  # 64 MiB of z
+    for payload in (big, zenoh.ZBytes(big)):
+        peak, err = _peak_during(lambda: srv.on_features(payload, 0))
+        assert isinstance(err, WireError) and err.reason == "too_large", err
+        assert peak < 1 << 20, f"{peak / 2**20:.1f} MiB allocated to refuse it"
+    srv.on_features(feat(1000, 0, np.ones(system.cfg.a_out, np.float32)), 0)  # the right size passes
+    # a payload within the cap but whose array is not the expected shape: refused before its data is copied
+    from edge_emulator.transport import decode
+
+    mid = encode("offer", frame=1, device=0, version=0, f=np.zeros(8 << 10, np.float32), t=time.time())
+    peak, err = _peak_during(lambda: decode(mid, "offer", max_bytes=1 << 20, schema={
+        "f": __import__("edge_emulator.transport", fromlist=["Array"]).Array(dtypes=("float32",), shape=(32,))}))
+    # (msgpack's own copy of the bytes only: the array's data is never copied)
+    assert isinstance(err, WireError) and err.reason == "bad_array" and peak < 1.5 * len(mid), (err, peak)
+
+    src = FeatureSet(torch.randn(12, K, A_IN), torch.arange(12) % C, "src", system.cfg.classes)
+    core = AdapterCore(system, src, tmp_path / "state", key=KEY, rejects=RejectCounter(), adapt_after=3)
+    try:
+        big_offer = encode("offer", frame=1, device=0, version=0, f=np.zeros(16 << 20, np.float32), t=time.time())
+        peak, err = _peak_during(lambda: core.on_offer(big_offer, 0))
+        assert isinstance(err, WireError) and err.reason == "too_large" and peak < 1 << 20, (err, peak)
+    finally:
+        core.close()
+    shapes = {n: tuple(t.shape) for n, t in system.decoder.state_dict().items()}
+    vm = VersionManager("server", KEY, shapes, RejectCounter())
+    huge = {n: torch.zeros(*s) for n, s in shapes.items()}
+    huge["net.0.weight"] = torch.zeros(4096, 4096)  # 64 MiB
+    bundle = pack_bundle(huge, version=1, party="server", key=KEY)
+    peak, err = _peak_during(lambda: vm.on_bundle(bundle))
+    assert getattr(err, "reason", None) == "too_large" and peak < 1 << 20, (err, peak)
+    assert vm.on_bundle(pack_bundle(system.decoder.state_dict(), version=1, party="server", key=KEY)) == 1
+
+
+def test_zenoh_receive_limit_is_set_in_every_session_and_deploy_config():
+    """The sessions the processes open, the router config and the client TLS configs set zenoh's
+    receive size limit (64 MiB, not zenoh's 1 GiB); a real router drops a put beyond it."""
+    import json
+    import re
+
+    import zenoh
+
+    from edge_emulator.transport import ZenohConfig, build_config, free_port, open_session
+
+    deploy = Path(__file__).resolve().parents[1] / "deploy"
+    for cfg in (ZenohConfig(), ZenohConfig(mode="router")):
+        assert json.loads(str(build_config(cfg)))["transport"]["link"]["rx"]["max_message_size"] == 64 << 20
+    for f in ("zenoh/router.json5", "zenoh/client-tls.json5"):
+        conf = json.loads(str(zenoh.Config.from_json5((deploy / f).read_text())))
+        assert conf["transport"]["link"]["rx"]["max_message_size"] == 64 << 20, f
+    assert len(re.findall(r"max_message_size: 67108864", (deploy / "gen-certs.sh").read_text())) == 2
+    # the limit is enforced: a router accepting at most 1 MiB per message
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    got: list[int] = []
+    with open_session(ZenohConfig(mode="router", listen=[ep], max_message_bytes=1 << 20)) as _r, \
+            open_session(ZenohConfig(connect=[ep])) as a, open_session(ZenohConfig(connect=[ep])) as b:
+        sub = b.declare_subscriber("lim/x", lambda s: got.append(len(s.payload.to_bytes())))
+        time.sleep(0.5)
+        for n in (2 << 20, 512 << 10):
+            a.put("lim/x", b"\0" * n, congestion_control=zenoh.CongestionControl.BLOCK)
+        end = time.monotonic() + 10
+        while time.monotonic() < end and not got:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        sub.undeclare()
+    assert got == [512 << 10], got
+
+
+# --------------------------------------------------------------------------- 14. the signing key
+def test_signing_key_from_a_private_file_or_a_systemd_credential(tmp_path, monkeypatch):
+    """The key comes from a file only its owner can read (--key-file, $EDGE_EMU_KEY_FILE) or
+    from systemd's LoadCredential= ($CREDENTIALS_DIRECTORY/edge-emu-key), not from the
+    environment; `up`'s children get a 0600 key file, not the key."""
+    from edge_emulator.emulator.procs import child_env, write_key_file
+    from edge_emulator.transport import load_key
+
+    monkeypatch.delenv("EDGE_EMU_KEY", raising=False)
+    monkeypatch.delenv("EDGE_EMU_KEY_FILE", raising=False)
+    monkeypatch.delenv("CREDENTIALS_DIRECTORY", raising=False)
+    f = write_key_file(tmp_path / "key", KEY)
+    assert (f.stat().st_mode & 0o777) == 0o600
+    assert load_key(key_file=f) == KEY
+    f.chmod(0o644)
+    with pytest.raises(ValueError, match="readable by others"):
+        load_key(key_file=f)
+    f.chmod(0o600)
+    monkeypatch.setenv("EDGE_EMU_KEY_FILE", str(f))
+    assert load_key() == KEY
+    monkeypatch.delenv("EDGE_EMU_KEY_FILE")
+    creds = tmp_path / "creds"
+    creds.mkdir()
+    (creds / "edge-emu-key").write_text("hex:" + "ab" * 32 + "\n")
+    (creds / "edge-emu-key").chmod(0o440)  # systemd's mode; the directory is the unit's only
+    monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(creds))
+    monkeypatch.setenv("EDGE_EMU_KEY", "hex:" + "cd" * 32)
+    assert load_key() == b"\xab" * 32  # the credential wins over the environment
+    env = child_env(key_file=f)
+    assert "EDGE_EMU_KEY" not in env and env["EDGE_EMU_KEY_FILE"] == str(f.resolve())
+    import inspect
+
+    from edge_emulator.emulator import up
+
+    assert "child_env(key_file=" in inspect.getsource(up.run_up)  # up hands its children a key file

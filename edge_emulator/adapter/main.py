@@ -44,6 +44,7 @@ class AdapterOptions:
     system: str = "default"
     id: str = "0"
     key: str | None = None
+    key_file: Path | None = None  # the signing key's file (0600), or the systemd credential edge-emu-key
     adapt_after: int = 200
     snr_target: list[float] | None = None
     epochs: int = 30
@@ -105,7 +106,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
     ks = KeySpace(o.system)
     rt = ProcessRuntime("adapter", o.id, ks, parent_pid=o.parent_pid, stats_path=o.stats)
     rt.install_signals()
-    key = load_key(o.key, allow_insecure_default=o.insecure_dev_key)
+    key = load_key(o.key, key_file=o.key_file, allow_insecure_default=o.insecure_dev_key)
     limit_threads(o.threads)
     if (o.fps is None) != (o.t0 is None):
         raise ValueError("give both --fps and --t0 (the devices' frame clock), or neither")

@@ -21,8 +21,23 @@ from typing import Sequence
 log = logging.getLogger(__name__)
 
 
-def child_env(key_hex: str | None = None, extra: dict | None = None) -> dict[str, str]:
+def write_key_file(path: Path, key: bytes) -> Path:
+    """The signing key in a file only its owner can read (what the children get instead of the
+    key itself in their environment, which ``/proc/PID/environ`` shows)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(f"hex:{key.hex()}\n")
+    os.chmod(path, 0o600)
+    return path
+
+
+def child_env(key_hex: str | None = None, extra: dict | None = None, *, key_file: Path | None = None) -> dict[str, str]:
+    """The children's environment; the signing key as ``$EDGE_EMU_KEY_FILE`` (``key_file``), or
+    (``key_hex``, tests only) as ``$EDGE_EMU_KEY``."""
     env = dict(os.environ)
+    env.pop("EDGE_EMU_KEY", None)
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.setdefault("EDGE_EMU_THREADS", "1")
@@ -31,6 +46,8 @@ def child_env(key_hex: str | None = None, extra: dict | None = None) -> dict[str
     env["PYTHONUNBUFFERED"] = "1"
     if key_hex is not None:
         env["EDGE_EMU_KEY"] = f"hex:{key_hex}"
+    if key_file is not None:
+        env["EDGE_EMU_KEY_FILE"] = str(Path(key_file).resolve())
     env.update(extra or {})
     return env
 

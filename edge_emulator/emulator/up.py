@@ -26,7 +26,7 @@ from typing import Any
 
 from ..transport import KeySpace, ZenohConfig, free_port, open_session
 from .common import FrameRanges, write_json_atomic
-from .procs import Child, child_env, wait_port
+from .procs import Child, child_env, write_key_file, wait_port
 
 log = logging.getLogger(__name__)
 
@@ -215,8 +215,8 @@ def run_up(o: UpOptions, say=print) -> dict[str, Any]:
         snr_target = parse_snr(o.snr_target, K) if o.snr_target else None
         port = o.port or free_port()
         ep = f"tcp/127.0.0.1:{port}"
-        key_hex = os.urandom(32).hex()
-        env = child_env(key_hex)
+        # a fresh signing key, in a 0600 file (never in the children's environment)
+        env = child_env(key_file=write_key_file(out / "key", os.urandom(32)))
         ks = KeySpace(o.system)
         common = ["--connect", ep, "--system", o.system] + (["-v"] if o.verbose else [])
         t0 = float(int(time.time()))

@@ -46,6 +46,7 @@ __all__ = [
     "BundleRejected",
     "device_party",
     "load_key",
+    "read_key_file",
     "pack_bundle",
     "publish_bundle",
     "state_digest",
@@ -138,23 +139,25 @@ def pack_bundle(state: Mapping[str, Any], *, version: int, party: str, key: byte
 
 def unpack_bundle(payload: Any, *, key: bytes, expected_shapes: Mapping[str, tuple] | None = None,
                   party: str | None = None, min_version: int | None = None, system: str | None = None,
-                  base: str | None = None) -> tuple[int, dict[str, Any], dict[str, Any]]:
+                  base: str | None = None, max_bytes: int | None = None) -> tuple[int, dict[str, Any], dict[str, Any]]:
     """Verify a bundle; return ``(version, state, meta)`` or raise :class:`BundleRejected`.
 
     ``expected_shapes``: exact tensor names and shapes (e.g. ``{k: tuple(v.shape) for k, v in
     model.state_dict().items()}``).  ``party``: the receiver's own party name.
     ``min_version``: refuse older versions (replayed bundles). ``system`` / ``base``: refuse a
     bundle whose signed header names another system id / base checkpoint digest (or none).
+    ``max_bytes``: the payload's cap, checked before it is copied (``too_large``; default: the
+    ``weights`` kind's, 64 MiB).
     """
     import torch
 
     key = _check_key(key)
     try:
-        msg = decode(payload, "weights")
+        msg = decode(payload, "weights", max_bytes=max_bytes)
     except BundleRejected:
         raise
     except WireError as e:
-        raise BundleRejected("envelope", f"weights envelope: {e}") from None
+        raise BundleRejected("too_large" if e.reason == "too_large" else "envelope", f"weights envelope: {e}") from None
 
     if msg.get("sig") is None or msg.get("header") is None:
         raise BundleRejected("no_signature", "bundle is not signed")
@@ -237,10 +240,37 @@ def publish_bundle(session: Any, key_expr: str, payload: bytes) -> None:
 _HEX_RE = re.compile(r"^(?:[0-9a-fA-F]{2}){16,}$")
 
 
-def load_key(config_value: str | bytes | None = None, env_var: str = "EDGE_EMU_KEY", *,
-             allow_insecure_default: bool = False) -> bytes:
-    """The weight-signing key, from ``config_value`` or else ``$<env_var>``.
+CREDENTIAL_NAME = "edge-emu-key"  # systemd: LoadCredential=edge-emu-key:/etc/edge-emu/key
 
+
+def read_key_file(path: str | os.PathLike) -> str:
+    """The key text of a key file, refused (``ValueError``) when group or others may read it,
+    unless systemd put it there (``$CREDENTIALS_DIRECTORY``, readable by the unit only)."""
+    import stat
+
+    p = os.fspath(path)
+    try:
+        st = os.stat(p)
+        creds = os.environ.get("CREDENTIALS_DIRECTORY")
+        in_creds = bool(creds) and os.path.dirname(os.path.abspath(p)) == os.path.abspath(creds)
+        if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO) and not in_creds:
+            raise ValueError(f"key file {p} is readable by others (mode {stat.S_IMODE(st.st_mode):04o}); "
+                             f"chmod 600 it (or use systemd LoadCredential={CREDENTIAL_NAME}:FILE)")
+        with open(p, encoding="utf-8") as fh:
+            return fh.read().strip()
+    except OSError as exc:
+        raise ValueError(f"cannot read key file {p}: {exc.strerror}") from None
+
+
+def load_key(config_value: str | bytes | None = None, env_var: str = "EDGE_EMU_KEY", *,
+             allow_insecure_default: bool = False, key_file: str | os.PathLike | None = None) -> bytes:
+    """The weight-signing key, from the first of: ``config_value`` (``--key``: visible in the
+    process list, for tests), ``key_file`` (``--key-file``), the systemd credential
+    ``$CREDENTIALS_DIRECTORY/edge-emu-key`` (``LoadCredential=``), ``$<env_var>_FILE``, and
+    ``$<env_var>`` (the environment of a process is readable in ``/proc/PID/environ`` and is
+    inherited by its children: prefer a file).
+
+    A key file must not be readable by group or others (:func:`read_key_file`).
     Formats: ``hex:<hex>``, ``text:<utf-8>``, or bare (hex if it is >= 32 hex digits of even
     length, else utf-8 text).  At least 16 bytes.  With nothing configured, ``ValueError``;
     unless ``allow_insecure_default``, which returns :data:`INSECURE_DEV_KEY` with a warning
@@ -248,14 +278,26 @@ def load_key(config_value: str | bytes | None = None, env_var: str = "EDGE_EMU_K
     """
     source = "config"
     value: str | bytes | None = config_value
+    creds = os.environ.get("CREDENTIALS_DIRECTORY")
     if value is None or value == "":
-        value, source = os.environ.get(env_var) or None, f"${env_var}"
+        candidates = [(key_file, "--key-file")]
+        if creds:
+            candidates.append((os.path.join(creds, CREDENTIAL_NAME), f"credential {CREDENTIAL_NAME}"))
+        candidates.append((os.environ.get(f"{env_var}_FILE") or None, f"${env_var}_FILE"))
+        for path, what in candidates:
+            if path is None or (what.startswith("credential") and not os.path.exists(path)):
+                continue
+            value, source = read_key_file(path), f"{what} ({os.fspath(path)})"
+            break
+        else:
+            value, source = os.environ.get(env_var) or None, f"${env_var}"
     if value is None:
         if allow_insecure_default:
             warnings.warn("no weight-signing key configured; using the INSECURE built-in dev key", stacklevel=2)
             log.warning("no weight-signing key configured (%s); using the INSECURE built-in dev key", env_var)
             return INSECURE_DEV_KEY
-        raise ValueError(f"no weight-signing key: set ${env_var} or the config key (hex or text, >= {MIN_KEY_BYTES} bytes)")
+        raise ValueError(f"no weight-signing key: give --key-file FILE (mode 0600), systemd LoadCredential="
+                         f"{CREDENTIAL_NAME}:FILE, or set ${env_var}_FILE or ${env_var} (hex or text, >= {MIN_KEY_BYTES} bytes)")
     if isinstance(value, (bytes, bytearray)):
         key = bytes(value)
     else:
