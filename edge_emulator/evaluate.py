@@ -35,7 +35,7 @@ def fading_link(cfg: SystemConfig, fading: str = "none", rician_k: float = 0.0, 
 
 
 @torch.no_grad()
-def predict_over_link(system, data, link, snr_db: list[float], generator: torch.Generator,
+def predict_over_link(system, data, link, snr_db, generator: torch.Generator,
                       batch_size: int = 256, device: str = "cpu") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(logits [N, C], labels [N], gains [N, K]) of ``system`` over the fading block ``link``.
 
@@ -49,7 +49,7 @@ def predict_over_link(system, data, link, snr_db: list[float], generator: torch.
     link.eval()
     n, k = len(data), system.cfg.num_devices
     gains = draw_gains(link.model, (n,), k, generator=generator)
-    snr = torch.as_tensor(snr_db, dtype=torch.float64)
+    snr = torch.as_tensor(snr_db, dtype=torch.float64)  # [K], or [N, K] per frame (a schedule)
     outs, ys = [], []
     system.to(device)
     for i in range(0, n, batch_size):
@@ -58,7 +58,7 @@ def predict_over_link(system, data, link, snr_db: list[float], generator: torch.
         x = x.to(device)
         f = x if x.dim() == 3 else system.extract(x)
         z = system.encode_features(f)
-        z_hat = link(z, snr_db=snr, generator=generator, gains=gains[idx])
+        z_hat = link(z, snr_db=snr[idx] if snr.dim() == 2 else snr, generator=generator, gains=gains[idx])
         outs.append(system.server_decode(z_hat).cpu())
         ys.append(y)
     system.train(was_training)
@@ -69,11 +69,14 @@ def run_eval(*, checkpoint: Path, data: str | None, domain: str, snr: str | None
              bits: int | None = None, out: Path | None = None, max_per_class: int | None = None,
              cache_dir: Path | None = None, seed: int = 0, device: str = "cpu", fading: str = "none",
              rician_k: float = 0.0, coherence: int = 1, csi: str = "perfect", pilots: int = 4,
-             shadowing_db: float = 0.0) -> dict[str, Any]:
+             shadowing_db: float = 0.0, snr_schedule: str | None = None, interp: str = "step",
+             fps: float = 4.0) -> dict[str, Any]:
     """``fading`` / ``rician_k`` / ``coherence`` (frames) / ``csi`` / ``pilots`` / ``shadowing_db``:
     evaluate over that fading link (channels/fading.py; the data set's samples are the frames, in
     order) with the noise and gains from ``torch.Generator().manual_seed(seed)``; the defaults keep
-    the plain AWGN link (and its global-RNG noise, as before)."""
+    the plain AWGN link (and its global-RNG noise, as before). ``snr_schedule`` (channels/schedule.py,
+    ``interp`` step or linear): frame i is sent at t = i / ``fps`` s at the schedule's SNRs, with the
+    checkpoint's (or ``snr``'s) SNRs as the base; the result adds the accuracy of each SNR segment."""
     configure_torch()
     system, meta = load_checkpoint(checkpoint, with_extractor=True)
     folder = open_dataset(data)
@@ -93,6 +96,17 @@ def run_eval(*, checkpoint: Path, data: str | None, domain: str, snr: str | None
         system.set_snr(parse_snr(snr, cfg.num_devices))
         cfg.snr_db = parse_snr(snr, cfg.num_devices)
     link = fading_link(cfg, fading, rician_k, coherence, csi, pilots, shadowing_db)
+    schedule = None
+    if snr_schedule is not None:
+        from .channels import FadingAnalogLink, FadingDigitalLink, FadingModel, SnrSchedule
+
+        schedule = SnrSchedule.parse(snr_schedule, cfg.snr_db, cfg.num_devices, interp=interp)
+        if not fps > 0:
+            raise ValueError(f"--fps must be > 0, got {fps}")
+        if link is None:  # per-frame SNRs need the stateless block; without fading it is the AWGN link
+            link = (FadingAnalogLink(FadingModel("none")) if cfg.channel == "analog" else
+                    FadingDigitalLink(FadingModel("none"), bits=cfg.bits, modulation=cfg.modulation,
+                                      mapping=cfg.mapping, r=cfg.rsin_r))
     torch.manual_seed(seed)
     if meta.get("extractor_file"):
         sets = domain_views(folder, [domain], cfg, max_per_class)
@@ -104,12 +118,26 @@ def run_eval(*, checkpoint: Path, data: str | None, domain: str, snr: str | None
     if link is None:
         logits, y = predict(system, sets[domain], device=device)
     else:
-        logits, y, gains = predict_over_link(system, sets[domain], link, cfg.snr_db,
+        n = len(sets[domain])
+        snr_frames = (torch.tensor(cfg.snr_db, dtype=torch.float64).expand(n, -1) if schedule is None
+                      else schedule.at(torch.arange(n, dtype=torch.float64) / fps))
+        logits, y, gains = predict_over_link(system, sets[domain], link, snr_frames,
                                              torch.Generator().manual_seed(seed), device=device)
-        inst_db = 10 * torch.log10(gains.abs().pow(2).clamp_min(1e-30)) + torch.tensor(cfg.snr_db)
+        inst_db = 10 * torch.log10(gains.abs().pow(2).clamp_min(1e-30)) + snr_frames
         extra = {"fading": {**link.model.to_dict(), "csi": link.csi, "pilots": link.pilots if link.csi == "estimated" else None},
                  "instantaneous_snr_db": {"mean": inst_db.mean(0).tolist(), "p10": inst_db.quantile(0.1, dim=0).tolist(),
                                           "p50": inst_db.quantile(0.5, dim=0).tolist()}}
+        if schedule is not None:
+            correct = logits.argmax(1) == y
+            segments, start = [], 0
+            for i in range(1, n + 1):
+                if i == n or not torch.equal(snr_frames[i], snr_frames[start]):
+                    segments.append({"t_start_s": start / fps, "t_end_s": i / fps, "frames": i - start,
+                                     "snr_db": snr_frames[start].tolist(),
+                                     "accuracy": float(correct[start:i].float().mean())})
+                    start = i
+            extra["snr_schedule"] = {"schedule": str(schedule), "interp": interp, "fps": fps,
+                                     "segments": segments if len(segments) <= 100 else segments[:100]}
     pred = logits.argmax(1)
     cm = confusion_matrix(pred, y, cfg.num_classes)
     out = Path(out or checkpoint)

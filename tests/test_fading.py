@@ -1,7 +1,7 @@
 """Fading blocks (channels/fading.py) against theory, the SNR schedule parser, and `eval --fading`.
 
 Statistical bound used throughout: a Monte-Carlo estimate must lie within ``SIGMAS = 3`` of its
-own standard error (SE) of the closed form. Error rates are averaged per frame and the SE is the
+own standard error (SE) of the closed form; each SNR point has its own seed (independent checks). Error rates are averaged per frame and the SE is the
 sample standard deviation of the per-frame rates over sqrt(frames), so bits that share a frame's
 gain are not counted as independent. Sample sizes are chosen for an SE of about 5 % of the
 smallest rate (a few seconds on a shared CPU). SNR convention of the BER tests: ``snr_db`` is
@@ -83,7 +83,7 @@ def test_rayleigh_outage_probability(snr_db):
     """P(instantaneous SNR < 0 dB) = 1 - exp(-thr / avg) with thr = 1 (linear)."""
     n = 40_000
     _, h, _ = FadingAnalogLink(FadingModel("rayleigh")).forward(torch.zeros(n, 1, 2), snr_db=snr_db,
-                                                               generator=gen(1), return_gains=True)
+                                                               generator=gen(100 + int(snr_db)), return_gains=True)
     inst = h.abs().pow(2) * 10 ** (snr_db / 10)
     p = 1 - math.exp(-1 / 10 ** (snr_db / 10))
     out = (inst < 1.0).double().flatten()
@@ -92,14 +92,15 @@ def test_rayleigh_outage_probability(snr_db):
 
 @pytest.mark.parametrize("snr_db", [0.0, 10.0, 20.0])
 def test_qpsk_ber_over_rayleigh_perfect_csi(snr_db):
-    rates = frame_bit_error_rate(FadingDigitalLink(FadingModel("rayleigh"), csi="perfect"), snr_db, 30_000, 1, seed=2)
+    rates = frame_bit_error_rate(FadingDigitalLink(FadingModel("rayleigh"), csi="perfect"), snr_db, 30_000, 1,
+                                 seed=200 + int(snr_db))
     assert_close(rates, rayleigh_qpsk_ber(snr_db))
 
 
 @pytest.mark.parametrize("snr_db", [0.0, 10.0, 20.0])
 def test_qpsk_ber_over_rayleigh_estimated_csi(snr_db):
     link = FadingDigitalLink(FadingModel("rayleigh"), csi="estimated", pilots=4)
-    rates = frame_bit_error_rate(link, snr_db, 30_000, 1, seed=3)
+    rates = frame_bit_error_rate(link, snr_db, 30_000, 1, seed=300 + int(snr_db))
     assert_close(rates, rayleigh_qpsk_ber_ls(snr_db, 4))
     assert rayleigh_qpsk_ber_ls(snr_db, 4) > rayleigh_qpsk_ber(snr_db)  # estimation costs
 
@@ -334,3 +335,19 @@ def test_eval_fading_errors_are_one_line(tiny_checkpoint, builtin_small):
                            (["--fading", "rayleigh", "--coherence", "0"], "coherence")):
         r = CliRunner().invoke(app, base + extra)
         assert r.exit_code == 2 and message in r.output and r.output.count("\n") == 1, r.output
+
+
+def test_eval_with_an_snr_schedule(tiny_checkpoint, builtin_small, tmp_path):
+    from edge_emulator.cli import app
+
+    args = ["eval", "--checkpoint", str(tiny_checkpoint), "--data", str(builtin_small), "--domain", "render",
+            "--max-per-class", "1", "--out", str(tmp_path), "--snr-schedule", "2:0s=10,1s=-20", "--fps", "2"]
+    r = CliRunner().invoke(app, args, catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "eval-render.json").read_text())
+    segs = res["snr_schedule"]["segments"]  # frames at t = 0, 0.5, ..., 2.5 s
+    assert [g["frames"] for g in segs] == [2, 4]
+    assert [g["snr_db"][1] for g in segs] == [10.0, -20.0] and segs[0]["snr_db"][0] == 5.0
+    assert res["fading"]["kind"] == "none"
+    bad = CliRunner().invoke(app, args[:-4] + ["--snr-schedule", "9:0s=1"])
+    assert bad.exit_code == 2 and "links are numbered 1..4" in bad.output

@@ -71,6 +71,9 @@ def eval_cmd(
     csi: str = typer.Option("perfect", "--csi", help="Receiver's gain for zero-forcing: perfect, or estimated (LS on --pilots pilots)"),
     pilots: int = typer.Option(4, "--pilots", help="Pilot symbols per frame for --csi estimated"),
     shadowing: float = typer.Option(0.0, "--shadowing", help="Log-normal shadowing sigma in dB (0: none; one draw per link)"),
+    snr_schedule: Optional[str] = typer.Option(None, "--snr-schedule", help="Per-link SNR over time, e.g. 1:0s=5,60s=-15 (links 1..K, ';' between links); frame i is at t = i/--fps"),
+    interp: str = typer.Option("step", "--snr-interp", help="--snr-schedule between points: step or linear (in dB)"),
+    fps: float = typer.Option(4.0, "--fps", help="Frames per second of the evaluated stream (for --snr-schedule)"),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Accuracy of a checkpoint on one domain, and its confusion matrix."""
@@ -79,11 +82,17 @@ def eval_cmd(
     setup_logging(verbose)
     r = run_eval(checkpoint=checkpoint, data=data, domain=domain, snr=snr, channel=channel, bits=bits, out=out,
                  max_per_class=max_per_class, cache_dir=cache_dir, seed=seed, fading=fading, rician_k=rician_k,
-                 coherence=coherence, csi=csi, pilots=pilots, shadowing_db=shadowing)
+                 coherence=coherence, csi=csi, pilots=pilots, shadowing_db=shadowing,
+                 snr_schedule=snr_schedule, interp=interp, fps=fps)
     fd = r.get("fading")
     link = "awgn" if fd is None else fd["kind"] + (f" K={fd['k_factor']:g}" if fd["kind"] == "rician" else "") + f", {fd['csi']} CSI"
     print_table(f"eval {domain}", [{"domain": domain, "snr_db": ",".join(f"{s:g}" for s in r["snr_db"]),
                                     "channel": r["channel"], "link": link, "accuracy": r["accuracy"], "n": r["n"]}])
+    if r.get("snr_schedule"):
+        print_table(f"eval {domain}: SNR schedule {r['snr_schedule']['schedule']} ({r['snr_schedule']['interp']})",
+                    [{"t_s": f"{g['t_start_s']:g}-{g['t_end_s']:g}", "frames": g["frames"],
+                      "snr_db": ",".join(f"{v:.3g}" for v in g["snr_db"]), "accuracy": g["accuracy"]}
+                     for g in r["snr_schedule"]["segments"]])
     console.print(f"confusion matrix: {r['confusion_png']}")
 
 
