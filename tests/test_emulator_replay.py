@@ -263,7 +263,9 @@ def test_a_device_restarted_while_the_adapter_is_down_reaches_the_current_versio
         sub = obs.declare_subscriber(f"{ks.prefix}/status/device/0", safe_callback(on_status, RejectCounter()))
         dev = Child("device-0", ["device", "--checkpoint", str(ckpt), "--index", "0", "--connect", ep, "--system",
                                  ks.system, "--data", str(data), "--domain", "tgt", "--fps", "2",
-                                 "--t0", str(float(int(time.time()))), "--wait-peers", "0", "--offer-every", "0",
+                                 # the clock started 2 min ago: the committed switch frame 100 (50 s at 2 fps)
+                                 # is already past, so the device switches as soon as it has the bundle
+                                 "--t0", str(float(int(time.time()) - 120)), "--wait-peers", "0", "--offer-every", "0",
                                  "--state-file", str(tmp_path / "device-0.json")],
                     tmp_path / "device-0.log", child_env(KEY.hex())).start()
         try:
