@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from .config import write_json
+from .models.extractor import sha256_file
 
 log = logging.getLogger(__name__)
 CACHE_LAYOUT_VERSION = 1
@@ -61,14 +62,6 @@ class FeatureSet:
     def subset(self, idx: torch.Tensor) -> "FeatureSet":
         return FeatureSet(self.x[idx], self.y[idx], self.domain, self.classes,
                           [self.paths[i] for i in idx.tolist()] if self.paths else [], 0)
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def select_samples(samples: list[tuple[Path, int]], max_per_class: int | None) -> list[tuple[Path, int]]:
@@ -115,7 +108,7 @@ class FeatureCache:
             return None
         try:
             meta = json.loads(meta_path.read_text())
-            if meta.get("sha256") != _sha256(tensor_path):
+            if meta.get("sha256") != sha256_file(tensor_path):
                 raise ValueError("checksum mismatch")
             from safetensors.torch import load_file
 
@@ -140,7 +133,7 @@ class FeatureCache:
         save_file({"features": fs.x.half().contiguous(), "labels": fs.y.contiguous()}, str(tmp))
         tmp.replace(tensor_path)
         write_json(meta_path, {**desc, "key": key, "classes": fs.classes, "paths": fs.paths, "skipped": fs.skipped,
-                               "extract_seconds": fs.extract_seconds, "sha256": _sha256(tensor_path)})
+                               "extract_seconds": fs.extract_seconds, "sha256": sha256_file(tensor_path)})
 
     def get_or_extract(self, folder, domain: str, extractor: nn.Module, *, backbone: str, weights_id: str,
                        image_size: int = 224, view_size: int = 150, num_views: int = 4,

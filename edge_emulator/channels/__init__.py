@@ -11,7 +11,7 @@ from __future__ import annotations
 from torch import nn
 
 from .awgn import SNR, AWGNChannel, ComplexAWGN, snr_db_to_noise_var, snr_vector
-from .digital import DigitalLink
+from .digital import DigitalLink, check_link_args
 from .fading import (
     CSI_MODES,
     FADING_KINDS,
@@ -80,13 +80,7 @@ def build_channel(
     """
     if kind not in KINDS:
         raise ValueError(f"unknown channel kind {kind!r}: use one of {KINDS}")
-    if bits < 1:
-        raise ValueError(f"bits must be >= 1, got {bits}")
-    if r < 1:
-        raise ValueError(f"r must be >= 1, got {r}")
-    bits_per_symbol(modulation)
-    if mapping not in MAPPINGS:
-        raise ValueError(f"unknown mapping {mapping!r}: use one of {MAPPINGS}")
+    check_link_args(bits, r, modulation, mapping)
     if fading is not None or csi != "perfect":
         model = fading if fading is not None else FadingModel("none")
         link = (FadingAnalogLink(model, csi, pilots) if kind == "analog"

@@ -7,10 +7,21 @@ import torch
 from torch import Tensor, nn
 
 from .awgn import SNR, ComplexAWGN, randn_like
-from .modem import Demapper, Mapper, bits_to_index, index_to_bits
+from .modem import MAPPINGS, Demapper, Mapper, bits_per_symbol, bits_to_index, index_to_bits
 from .quantizer import adc_index, dac, quantize_index, rsin
 
 Z_MIN, Z_MAX = -1.0, 1.0  # range of the tanh-bounded compressor output
+
+
+def check_link_args(bits: int, r: int, modulation: str, mapping: str) -> None:
+    """The digital link's settings, checked once for every block that builds one (ValueError)."""
+    if bits < 1:
+        raise ValueError(f"bits must be >= 1, got {bits}")
+    if r < 1:
+        raise ValueError(f"r must be >= 1, got {r}")
+    bits_per_symbol(modulation)
+    if mapping not in MAPPINGS:
+        raise ValueError(f"unknown mapping {mapping!r}: use one of {MAPPINGS}")
 
 
 def surrogate_link(z: Tensor, noise: Tensor, bits: int, r: int = 3) -> Tensor:

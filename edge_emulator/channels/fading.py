@@ -75,8 +75,8 @@ import torch
 from torch import Tensor, nn
 
 from .awgn import SNR, _PerDeviceNoise
-from .digital import Z_MAX, Z_MIN, surrogate_link
-from .modem import MAPPINGS, Demapper, Mapper, bits_per_symbol, bits_to_index, index_to_bits
+from .digital import Z_MAX, Z_MIN, check_link_args, surrogate_link
+from .modem import Demapper, Mapper, bits_to_index, index_to_bits
 from .quantizer import dac, quantize_index
 
 FADING_KINDS = ("none", "rayleigh", "rician")
@@ -318,13 +318,7 @@ class FadingDigitalLink(_FadingBlock):
     def __init__(self, model: FadingModel | None = None, csi: str = "perfect", pilots: int = 4,
                  bits: int = 2, modulation: str = "qpsk", mapping: str = "gray", r: int = 3):
         super().__init__(model, csi, pilots)
-        if bits < 1:
-            raise ValueError(f"bits must be >= 1, got {bits}")
-        if r < 1:
-            raise ValueError(f"r must be >= 1, got {r}")
-        bits_per_symbol(modulation)
-        if mapping not in MAPPINGS:
-            raise ValueError(f"unknown mapping {mapping!r}: use one of {MAPPINGS}")
+        check_link_args(bits, r, modulation, mapping)
         self.bits, self.r = int(bits), int(r)
         self.mapper = Mapper(modulation, mapping)
         self.demapper = Demapper(modulation, mapping)
