@@ -40,7 +40,6 @@ class AdaptConfig(TrainConfig):
       ``kd_direction`` (``hinton`` = -sum p_tc log p_st, ``paper`` = -sum p_st log p_tc);
     * ``snr_target``: the deployment SNR (dB, one per device; None = the source SNR);
     * ``dann_weight``: weight of the adversarial loss (the GRL warms its coefficient up 0 -> 1);
-    * ``eval_every``: target-accuracy curve every N epochs (0 = never; reporting only).
     * ``grad_clip_s2``: global gradient-norm clip of step 2 (None: off). At a low target SNR the
       received features carry noise of variance 10^(-SNR/10) per entry, so the decoder's
       gradients grow with the noise std: measured on PACS photo (source labels only) the
@@ -60,7 +59,6 @@ class AdaptConfig(TrainConfig):
     kd_direction: str = "hinton"
     snr_target: Optional[list[float]] = None
     dann_weight: float = 1.0
-    eval_every: int = 1
     grad_clip_s2: Optional[float] = 1.0
     steps_per_epoch: str = "source"
     eval_draws: int = 3
