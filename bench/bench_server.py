@@ -42,6 +42,7 @@ from _common import (  # noqa: E402
 )
 
 FRAME_BASE = 1 << 33  # frame ids >= 2**32 are msgpack uint64: a fixed 8-byte field to patch
+CLOCK_FPS = 1000.0  # the server's frame clock in this bench (window 3600 s: every frame a publisher sends is plausible)
 
 
 def template(k: int, a_out: int, seed: int = 0):
@@ -126,8 +127,11 @@ def one_run(K: int, P: int, rate: float, seconds: float, work: Path, log_dir: Pa
     router = start_router(port, log_dir)
     server = pubs = None
     try:
+        # the shared frame clock puts frame FRAME_BASE at the present (frame ids are checked against it)
+        t0 = time.time() - FRAME_BASE / CLOCK_FPS
         server = Proc(f"server-K{K}", cli("server", "--checkpoint", str(ck), "--connect", ep,
-                                            "--deadline-ms", "5000"), log_dir, child_env())
+                                            "--deadline-ms", "5000", "--fps", str(CLOCK_FPS), "--t0", repr(t0),
+                                            "--frame-window", "3600"), log_dir, child_env())
         samples: list[tuple[float, float, int, int]] = []  # (t_status, server_cpu, views, decoded)
         last_status: dict = {}
         lock = threading.Lock()

@@ -541,3 +541,49 @@ def test_load_key(monkeypatch):
         load_key("short")
     with pytest.raises(ValueError, match="not valid hex"):
         load_key("hex:zz")
+
+
+def test_fast_features_decoder_matches_the_generic_one():
+    """The server's typed fast path accepts exactly what decode() accepts, with its reasons."""
+    from edge_emulator.transport.fastwire import FeaturesDecoder, PredictionEncoder
+
+    z = np.arange(4, dtype=np.float32)
+    good = encode("features", frame=7, device=2, version=1, t_capture=1.5, t_send=2, z=z, label=3, extra="ignored")
+    fast = FeaturesDecoder(4)
+    m, ref = fast.decode(good), decode(good, "features")
+    assert (m.frame, m.device, m.version, m.t_capture, m.t_send, m.label) == (7, 2, 1, 1.5, 2.0, 3)
+    np.testing.assert_array_equal(m.z, ref["z"])
+    assert not m.z.flags.writeable  # a view on the payload, copied only into the server's slot
+    bad = [
+        b"\xc1\xc1\xc1", good[:-5], good + b"\x00", msgpack.packb([1, 2, 3]), msgpack.packb({"kind": "features"}),
+        msgpack.packb({"v": 99, "kind": "features"}), msgpack.packb({"v": 1}), encode("offer", frame=1),
+        encode("features", frame=1, device=0, version=0, t_capture=0.0, z=z),
+        encode("features", frame="1", device=0, version=0, t_capture=0.0, t_send=0.0, z=z),
+        encode("features", frame=True, device=0, version=0, t_capture=0.0, t_send=0.0, z=z),
+        encode("features", frame=1, device=0, version=0, t_capture="0", t_send=0.0, z=z),
+        encode("features", frame=1, device=0, version=0, t_capture=0.0, t_send=0.0, z=z, label="cat"),
+        encode("features", frame=1, device=0, version=0, t_capture=0.0, t_send=0.0, z=z.astype(np.float64)),
+        encode("features", frame=1, device=0, version=0, t_capture=0.0, t_send=0.0, z=np.zeros((2, 2), np.float32)),
+        encode("features", frame=1, device=0, version=0, t_capture=0.0, t_send=0.0,
+               z={"dtype": "float32", "shape": [4], "data": b"\x00" * 15}),
+        encode("features", frame=1, device=0, version=0, t_capture=0.0, t_send=0.0, z=[0.0, 1.0]),
+        msgpack.packb({"v": True, "kind": "features", "frame": 1, "device": 0, "version": 0, "t_capture": 0.0,
+                       "t_send": 0.0, "z": {"dtype": "float32", "shape": [4], "data": bytes(16)}}),
+    ]
+    for payload in bad:
+        with pytest.raises(WireError) as generic:
+            decode(payload, "features")
+        with pytest.raises(WireError) as e:
+            fast.decode(payload)
+        assert e.value.reason == generic.value.reason, (payload[:40], e.value, generic.value)
+    with pytest.raises(WireError) as e:  # well-formed, but not this receiver's a_out
+        fast.decode(encode("features", frame=1, device=0, version=0, t_capture=0.0, t_send=0.0, z=np.zeros(5, np.float32)))
+    assert e.value.reason == "wrong_shape"
+    with pytest.raises(WireError) as e:
+        FeaturesDecoder(4, max_bytes=64).decode(good)
+    assert e.value.reason == "too_large"
+    pred = {"frame": 3, "version": 1, "pred": 2, "probs": np.array([0.1, 0.2, 0.7], np.float32), "complete": False,
+            "missing": [1], "latency_ms": 4.5, "t_decision": 9.0, "label": None, "transport_ms": 0.5, "mismatched": False}
+    out = decode(PredictionEncoder().encode(pred), "prediction")
+    np.testing.assert_array_equal(out["probs"], pred["probs"])
+    assert {k: out[k] for k in pred if k != "probs"} == {k: v for k, v in pred.items() if k != "probs"}

@@ -55,6 +55,7 @@ from ..emulator.clock import ClockVote, FrameWindow
 from ..emulator.common import FrameClock
 from ..emulator.versioning import VersionManager
 from ..transport import WireError, decode
+from ..transport.fastwire import FeaturesDecoder
 
 log = logging.getLogger(__name__)
 
@@ -70,17 +71,25 @@ def decoder_arrays(state: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
             np.ascontiguousarray(g("net.2.weight").T), g("net.2.bias"))
 
 
-@dataclass
 class Slot:
-    frame: int
-    z: np.ndarray  # [K, a_out]
-    have: np.ndarray  # [K] bool
-    versions: list
-    t_first: float
-    t_capture: float = math.inf
-    transport: float = 0.0
-    label: int | None = None
-    n: int = 0
+    """One open frame: the K views so far, as a bit mask of the devices that delivered."""
+
+    __slots__ = ("frame", "z", "mask", "versions", "v0", "mixed", "t_first", "t_capture", "transport", "label", "n")
+
+    def __init__(self, frame: int, K: int, a_out: int, t_first: float) -> None:
+        self.frame, self.t_first = frame, t_first
+        self.z = np.zeros((K, a_out), np.float32)
+        self.mask = 0  # bit k: device k's view is here
+        self.versions: list = [None] * K
+        self.v0: int | None = None  # the version of the first view; ``mixed`` once another arrives
+        self.mixed = False
+        self.t_capture = math.inf
+        self.transport = 0.0
+        self.label: int | None = None
+        self.n = 0
+
+    def has(self, k: int) -> bool:
+        return bool(self.mask >> k & 1)
 
 
 @dataclass
@@ -150,6 +159,9 @@ class ServerCore:
         self.open: "OrderedDict[int, Slot]" = OrderedDict()
         self.ready: deque[int] = deque()
         self.alive: set[int] = set()
+        self._all = (1 << self.K) - 1
+        self._expect = self._all  # bit mask of the devices a frame waits for
+        self._wire = FeaturesDecoder(self.a_out, max_bytes=self.max_features_bytes)
         self._done: OrderedDict[int, None] = OrderedDict()  # recently decoded frames (bounded)
         self._done_cap = 65536
         self._done_heap: list[int] = []  # min-heap over _done (lazy deletion): the smallest done frame
@@ -165,24 +177,16 @@ class ServerCore:
             return
         with self._cond:
             (self.alive.add if up else self.alive.discard)(k)
+            self._expect = sum(1 << j for j in self.alive) if self.alive else self._all
             # frames that were only waiting for a device that just went down are complete now
             for f, s in self.open.items():
                 if f not in self.ready and self._complete(s):
                     self.ready.append(f)
             self._cond.notify()
 
-    def _expected(self) -> np.ndarray:
-        exp = np.zeros(self.K, dtype=bool)
-        if self.alive:
-            for k in self.alive:
-                if 0 <= k < self.K:
-                    exp[k] = True
-        else:
-            exp[:] = True
-        return exp
-
     def _complete(self, s: Slot) -> bool:
-        return bool(np.all(s.have | ~self._expected())) and s.n > 0
+        """Every device that is up (all K while no liveliness is known) has delivered."""
+        return s.n > 0 and s.mask & self._expect == self._expect
 
     # -- the frame clock ---------------------------------------------------------------------
     def on_device_status(self, payload: Any, key_device: int) -> None:
@@ -210,16 +214,14 @@ class ServerCore:
     def on_features(self, payload: Any, key_device: int | None = None, t_recv: float | None = None) -> None:
         """Validate one ``features`` envelope and file it; raises WireError on refusal."""
         t_recv = time.time() if t_recv is None else t_recv
-        msg = decode(payload, "features", max_bytes=self.max_features_bytes)
-        k, frame, version = msg["device"], msg["frame"], msg["version"]
+        m = self._wire.decode(payload)
+        k, frame, version, z = m.device, m.frame, m.version, m.z
         if not 0 <= k < self.K:
             raise WireError("unknown_device", f"device {k} is not one of the {self.K} devices")
         if key_device is not None and key_device != k:
             raise WireError("device_mismatch", f"features of device {k} on device {key_device}'s key")
-        z = msg["z"]
-        if z.shape != (self.a_out,):
-            raise WireError("wrong_shape", f"z has shape {list(z.shape)}, expected [{self.a_out}]")
-        if not (np.isfinite(z).all() and math.isfinite(msg["t_capture"]) and math.isfinite(msg["t_send"])):
+        power = float(np.dot(z, z))  # one pass: the received power, and NaN / inf anywhere in z
+        if not (math.isfinite(power) and math.isfinite(m.t_capture) and math.isfinite(m.t_send)):
             raise WireError("non_finite", "z or a timestamp is NaN / inf")
         if frame < 0:
             raise WireError("implausible_frame", f"negative frame id {frame}")
@@ -230,38 +232,54 @@ class ServerCore:
                 self.window.check(frame, t_recv)
             elif self.require_clock:
                 raise WireError("no_clock", "no frame clock yet (no --fps/--t0, no majority of device statuses)")
-            lo = self._smallest_done()
-            if frame in self._done or (self._forgotten is not None and frame <= self._forgotten
-                                       and (lo is None or frame < lo)):
+            if self._is_late(frame):
                 self.counters["late_views"] += 1
                 return
             s = self.open.get(frame)
             if s is None:
-                s = Slot(frame, np.zeros((self.K, self.a_out), np.float32), np.zeros(self.K, bool), [None] * self.K,
-                         t_recv)
-                self.open[frame] = s
-                if len(self.open) > self.max_open:  # bounded: the oldest goes out incomplete
-                    oldest = next(iter(self.open))
-                    if oldest not in self.ready:
-                        self.ready.append(oldest)
-            if s.have[k]:
+                s = self._open_slot(frame, t_recv)
+            if s.mask >> k & 1:
                 raise WireError("duplicate_view", f"frame {frame} already has device {k}'s view")
-            s.z[k] = z
-            s.have[k] = True
-            s.versions[k] = version
-            s.n += 1
-            s.t_capture = min(s.t_capture, msg["t_capture"])
-            s.transport = max(s.transport, t_recv - msg["t_send"])
-            if msg.get("label") is not None and s.label is None:
-                s.label = int(msg["label"])
-            self.counters["views"] += 1
-            if self.max_frame is None or frame > self.max_frame:
-                self.max_frame = frame
-            if self.snr is not None and not self.snr.add(k, float(np.mean(z.astype(np.float64) ** 2))):
+            self._file(s, k, m, t_recv)
+            if self.snr is not None and not self.snr.add(k, power / self.a_out):
                 self.counters["snr_outliers"] += 1
             if self._complete(s):
                 self.ready.append(frame)
                 self._cond.notify()
+
+    def _is_late(self, frame: int) -> bool:
+        """The frame was decoded, or lies below every frame the server still remembers."""
+        if frame in self._done:
+            return True
+        if self._forgotten is None or frame > self._forgotten:
+            return False
+        lo = self._smallest_done()
+        return lo is None or frame < lo
+
+    def _open_slot(self, frame: int, t_recv: float) -> Slot:
+        s = self.open[frame] = Slot(frame, self.K, self.a_out, t_recv)
+        if len(self.open) > self.max_open:  # bounded: the oldest goes out incomplete
+            oldest = next(iter(self.open))
+            if oldest not in self.ready:
+                self.ready.append(oldest)
+        return s
+
+    def _file(self, s: Slot, k: int, m, t_recv: float) -> None:
+        s.z[k] = m.z
+        s.mask |= 1 << k
+        s.versions[k] = m.version
+        if s.v0 is None:
+            s.v0 = m.version
+        elif m.version != s.v0:
+            s.mixed = True
+        s.n += 1
+        s.t_capture = min(s.t_capture, m.t_capture)
+        s.transport = max(s.transport, t_recv - m.t_send)
+        if m.label is not None and s.label is None:
+            s.label = int(m.label)
+        self.counters["views"] += 1
+        if self.max_frame is None or m.frame > self.max_frame:
+            self.max_frame = m.frame
 
     # -- decoding ----------------------------------------------------------------------------
     def next_deadline(self) -> float | None:
@@ -340,11 +358,8 @@ class ServerCore:
             z = np.stack([s.z for s in group])  # [B, K, a_out]
             mism = np.zeros(len(group), bool)
             for i, s in enumerate(group):
-                for k in range(self.K):
-                    if s.have[k] and s.versions[k] != v:
-                        z[i, k] = 0.0  # another encoder's features: never decoded with this decoder
-                        s.have[k] = False
-                        mism[i] = True
+                if s.mixed or (s.v0 is not None and s.v0 != v):
+                    mism[i] = self._zero_other_versions(s, z[i], v)
             h = np.maximum(z.reshape(len(group), -1) @ w1 + b1, 0.0)
             logits = h @ w2 + b2
             logits -= logits.max(1, keepdims=True)
@@ -352,7 +367,7 @@ class ServerCore:
             p /= p.sum(1, keepdims=True)
             t_dec = time.time() if now is None else now
             for i, s in enumerate(group):
-                missing = [k for k in range(self.K) if not s.have[k]]
+                missing = [] if s.mask == self._all else [k for k in range(self.K) if not s.mask >> k & 1]
                 complete = not missing
                 out.append({"frame": s.frame, "version": v, "pred": int(p[i].argmax()),
                             "probs": p[i].astype(np.float32), "complete": complete, "missing": missing,
@@ -366,6 +381,17 @@ class ServerCore:
             self.vm.advance(max(s.frame for s in group))
         out.sort(key=lambda r: r["frame"])
         return out
+
+    def _zero_other_versions(self, s: Slot, z: np.ndarray, v: int) -> bool:
+        """Zero the views of ``s`` made by another encoder version than ``v`` (never decoded
+        with this decoder); True when there was one."""
+        hit = False
+        for k in range(self.K):
+            if s.mask >> k & 1 and s.versions[k] != v:
+                z[k] = 0.0
+                s.mask &= ~(1 << k)
+                hit = True
+        return hit
 
     def drain(self) -> list[dict[str, Any]]:
         """Decode every open frame now (shutdown)."""

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from ..transport import KeySpace, WireError, ZenohConfig, device_index, encode, load_key, safe_callback
+from ..transport.fastwire import PredictionEncoder
 from ..emulator.common import FrameClock, ProcessRuntime, limit_threads, status_key_party
 from ..emulator.net import AliveTracker, RolloutPoller, block_publisher, fetch
 
@@ -80,8 +81,12 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
         pub_pred = block_publisher(session, ks.predictions())
         pub_snr = block_publisher(session, ks.snr())
 
+        feature_keys = {ks.features(k): k for k in range(system.cfg.num_devices)}  # no key parsing per view
+
         def on_features(sample) -> None:
-            core.on_features(sample.payload, device_index(str(sample.key_expr)))
+            key = str(sample.key_expr)
+            k = feature_keys.get(key)
+            core.on_features(sample.payload, device_index(key) if k is None else k)
 
         def on_bundle(sample) -> None:
             if core.vm.on_bundle(sample.payload) is not None:
@@ -114,9 +119,11 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
         rt.declare_alive()
         last_snr = 0.0
 
+        pred_encoder = PredictionEncoder()
+
         def publish(preds) -> None:
             for p in preds:
-                pub_pred.put(encode("prediction", **p))
+                pub_pred.put(pred_encoder.encode(p))
             published["predictions"] += len(preds)
 
         while not rt.stop.is_set():
