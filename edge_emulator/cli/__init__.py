@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from ._app import app
 from . import adapt as _adapt  # noqa: F401  (each module registers its commands)
+from . import dashboard as _dashboard  # noqa: F401
 from . import emulator as _emulator  # noqa: F401
 from . import experiment as _experiment  # noqa: F401
 from . import train as _train  # noqa: F401

@@ -9,6 +9,7 @@ from typing import List, Optional
 import typer
 
 from ._app import app, console, err_console, friendly, print_table
+from .dashboard import DEFAULT_DASHBOARD_PORT, DashboardHostOpt, DashboardPortOpt, up_dashboard
 
 DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image>; default: the data the checkpoint was trained on"
 CONNECT_HELP = "Router endpoint(s) to connect to, e.g. tcp/10.0.0.1:7447 (default tcp/127.0.0.1:7447)"
@@ -313,6 +314,9 @@ def up(
     port: Optional[int] = typer.Option(None, "--port", help="Router port on 127.0.0.1 (default: a free one)"),
     system: str = typer.Option("default", "--system", help="System id"),
     live: Optional[bool] = typer.Option(None, "--live/--no-live", help="Live table (default: when stdout is a terminal)"),
+    dashboard: bool = typer.Option(False, "--dashboard", help="Serve a live web page of the run (on 127.0.0.1 unless --dashboard-host)"),
+    dashboard_host: DashboardHostOpt = "127.0.0.1",
+    dashboard_port: DashboardPortOpt = DEFAULT_DASHBOARD_PORT,
     seed: int = typer.Option(0, "--seed"),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
@@ -327,8 +331,10 @@ def up(
                      epochs=epochs, source_snr=source_snr, max_per_class=max_per_class,
                      builtin_per_class=builtin_per_class, adapt_epochs=adapt_epochs, finetune_epochs=finetune_epochs,
                      deadline_ms=deadline_ms, port=port, system=system, live=live, seed=seed, verbose=verbose)
+    say = lambda s: console.print(s, highlight=False)  # noqa: E731
     try:
-        r = run_up(opts, say=lambda s: console.print(s, highlight=False))
+        with up_dashboard(dashboard, dashboard_host, dashboard_port, system, opts.window, say) as watch:
+            r = run_up(opts, say=say, **watch)
     except RuntimeError as exc:
         err_console.print(f"[red]error:[/red] {exc}", highlight=False)
         raise typer.Exit(1)

@@ -4,6 +4,11 @@ Subscribes to the server's predictions and SNR estimates, the adaptation service
 every process's status and the liveliness tokens. Live accuracy is computed from the label
 the replayed stream attached to each frame; it is a metric only (the adaptation service never
 sees a label).
+
+A ``listener`` (the dashboard's state) gets every message this observer accepted, decoded once
+here: ``listener(kind, message, party)`` with kind ``prediction`` (new frames only), ``snr``,
+``adapter_status``, ``status`` (party: the key's ``(role, id)``) and ``alive`` (a liveliness
+change, ``{"role", "id", "up"}``). What it raises is counted like a refused message.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ import math
 import threading
 import time
 from collections import deque
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -30,11 +35,13 @@ class Monitor:
     counted in ``evicted``) and the status of at most ``max_statuses`` parties."""
 
     def __init__(self, session, ks: KeySpace, num_devices: int, window: int = 100, max_frames: int = 250_000,
-                 max_statuses: int = 256) -> None:
+                 max_statuses: int = 256, listener: Callable[[str, dict, tuple | None], None] | None = None,
+                 rejects: RejectCounter | None = None) -> None:
+        self.listener = listener  # set before the subscribers: history arrives at once
         self.ks, self.K, self.window = ks, int(num_devices), int(window)
         self.max_frames, self.max_statuses = int(max_frames), int(max_statuses)
         self.evicted = 0
-        self.rejects = RejectCounter()
+        self.rejects = rejects if rejects is not None else RejectCounter()
         self._lock = threading.Lock()
         # frame -> (version, pred, label, complete, latency_ms, transport_ms, mismatched, t_recv)
         self.preds: dict[int, tuple] = {}
@@ -51,7 +58,11 @@ class Monitor:
             session.declare_subscriber(ks.adapter_status(), safe_callback(self._on_adapter, self.rejects, name="adapter")),
             session.declare_subscriber(status_all(ks), safe_callback(self._on_status, self.rejects, name="status")),
         ]
-        self.alive = AliveTracker(session, ks, self.rejects)
+        self.alive = AliveTracker(session, ks, self.rejects, on_change=self._on_alive)
+
+    def _tell(self, kind: str, msg: dict, party: tuple[str, str] | None = None) -> None:
+        if self.listener is not None:
+            self.listener(kind, msg, party)
 
     # -- callbacks ---------------------------------------------------------------------------
     def _on_pred(self, sample) -> None:
@@ -70,16 +81,19 @@ class Monitor:
                 self.evicted += 1
             self.t_first = now if self.t_first is None else self.t_first
             self.t_last = now
+        self._tell("prediction", m)
 
     def _on_snr(self, sample) -> None:
         m = decode(sample.payload, "snr")
         with self._lock:
             self.snr = [None if not math.isfinite(v) else v for v in m["snr_db"]]
+        self._tell("snr", m)
 
     def _on_adapter(self, sample) -> None:
         m = decode(sample.payload, "adapter_status")
         with self._lock:
             self.adapter = m
+        self._tell("adapter_status", m)
 
     def _on_status(self, sample) -> None:
         m = decode(sample.payload, "status")
@@ -91,6 +105,10 @@ class Monitor:
             self.statuses[who] = m
             while len(self.statuses) > self.max_statuses:
                 del self.statuses[next(iter(self.statuses))]
+        self._tell("status", m, who)
+
+    def _on_alive(self, role: str, pid: str, up: bool) -> None:
+        self._tell("alive", {"role": role, "id": pid, "up": up}, (role, pid))
 
     # -- views -------------------------------------------------------------------------------
     def status_of(self, role: str, pid: str) -> dict | None:

@@ -169,7 +169,9 @@ def _line(snap: dict, K: int, elapsed: float) -> str:
             f"adapter {a['state'] + ' ' + (a.get('detail') or '') if a else '-'}")
 
 
-def run_up(o: UpOptions, say=print) -> dict[str, Any]:
+def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, Any]:
+    """Run the system (module docstring). ``listener`` / ``rejects``: handed to the
+    :class:`~.monitor.Monitor` (the live dashboard's state and its refusal counter)."""
     from ..checkpoint import read_config
     from ..config import parse_snr
     from .monitor import Monitor
@@ -231,7 +233,7 @@ def run_up(o: UpOptions, say=print) -> dict[str, Any]:
         if not wait_port("127.0.0.1", port, 30, router.alive):
             raise RuntimeError(f"the router did not come up on {ep}:\n{router.tail()}")
         session = open_session(ZenohConfig(connect=[ep]))
-        monitor = Monitor(session, ks, K, o.window)
+        monitor = Monitor(session, ks, K, o.window, listener=listener, rejects=rejects)
         spawn("server", ["server", "--checkpoint", str(ckpt), "--deadline-ms", str(o.deadline_ms),
                          "--stats", str(stats_dir / "server.json"), "--state-file", str(party_dir / "server.json"),
                          *common])
