@@ -284,3 +284,99 @@ def test_dashboard_cli_refuses_bad_options_before_any_work():
                            text=True, timeout=60, env=env)
         assert p.returncode == 2, (args, p.stdout, p.stderr)
         assert msg in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+# --------------------------------------------------------------------------- up --dashboard in Chromium
+CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")
+
+
+@pytest.fixture(scope="module")
+def small_ckpt(builtin_small, tmp_path_factory) -> Path:
+    """A source model trained briefly (the page is under test, not the model)."""
+    from edge_emulator.config import TrainConfig
+    from edge_emulator.training.run import run_train
+
+    out = tmp_path_factory.mktemp("dash") / "source"
+    run_train(data=str(builtin_small), source="render", out=out, backbone="resnet18", weights="none",
+              snr_db=[20.0] * 4, train_cfg=TrainConfig(epochs=2, seed=0), show_progress=False)
+    return out
+
+
+def _browser():
+    """Headless Chromium with its performance (network) log."""
+    webdriver = pytest.importorskip("selenium.webdriver", reason="selenium not installed (pip install -e '.[dev]')")
+    from selenium.webdriver.chrome.service import Service
+
+    if not (CHROMIUM and CHROMEDRIVER):
+        pytest.skip("chromium / chromedriver not installed (Debian: apt-get install chromium chromium-driver; "
+                    "`make test` installs them when apt is available)")
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu", "--no-first-run",
+                "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                "--window-size=1400,1500"):
+        opts.add_argument(arg)
+    opts.set_capability("goog:loggingPrefs", {"performance": "ALL"})
+    return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
+
+
+def _requested_urls(driver) -> list[str]:
+    """Every URL the page asked for: the DevTools network log and the resource timing entries."""
+    urls = []
+    for entry in driver.get_log("performance"):
+        msg = json.loads(entry["message"])["message"]
+        if msg.get("method") == "Network.requestWillBeSent":
+            urls.append(msg["params"]["request"]["url"])
+    urls += driver.execute_script("return performance.getEntriesByType('resource').map(e => e.name)")
+    return urls
+
+
+@pytest.mark.slow
+def test_up_dashboard_in_headless_chromium(small_ckpt, builtin_small, tmp_path):
+    driver = _browser()
+    port = free_port()
+    url = f"http://127.0.0.1:{port}/"
+    cmd = [sys.executable, "-m", "edge_emulator", "up", "--checkpoint", str(small_ckpt), "--data", str(builtin_small),
+           "--target", "render", "--fps", "4", "--duration", "120", "--adapt-after", "100000", "--no-live",
+           "--out", str(tmp_path / "up"), "--dashboard", "--dashboard-port", str(port)]
+    log = open(tmp_path / "up.log", "w")
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)))
+
+    def snapshot() -> dict | None:
+        assert proc.poll() is None, (tmp_path / "up.log").read_text()[-3000:]
+        try:
+            return json.loads(_get(url + "api/snapshot")[2])
+        except OSError:
+            return None
+
+    try:
+        s = wait_for(lambda: (lambda x: x if x and sum(d["alive"] for d in x["devices"]) == 4
+                              and x["server"]["frames"] > 0 else None)(snapshot()), 300, step=0.5)
+        assert s, (tmp_path / "up.log").read_text()[-3000:]
+        driver.get(url)
+        rows = lambda: driver.execute_script("return document.querySelectorAll('#devices tbody tr').length")  # noqa: E731
+        frames = lambda: int(driver.find_element("id", "frames").text)  # noqa: E731
+        assert wait_for(lambda: rows() == 4 and frames() > 0, 30), driver.page_source[:2000]
+        cells = driver.execute_script(
+            "return [...document.querySelectorAll('#devices tbody tr')].map(r => r.cells[1].textContent)")
+        assert cells == ["yes"] * 4
+        first = frames()
+        assert wait_for(lambda: frames() > first, 10), (first, frames())  # it updates while frames stream
+        assert driver.find_element("id", "conn").text == "live"
+        urls = _requested_urls(driver)
+        assert any(u.endswith("/static/uplot/uPlot.iife.min.js") for u in urls), urls
+        assert any(u.endswith("/events") for u in urls), urls
+        foreign = [u for u in urls if not (u.startswith(url) or u.startswith("data:"))]
+        assert not foreign, f"the page fetched from elsewhere than 127.0.0.1: {foreign}"
+        driver.save_screenshot(str(tmp_path / "dashboard.png"))
+    finally:
+        driver.quit()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)  # up stops its children
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(10)
+        log.close()

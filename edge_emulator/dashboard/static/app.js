@@ -33,6 +33,9 @@ let switches = [];
 let snrChart = null;
 let snrSeries = 0;
 
+// the time axis spans at least a minute (a first point alone would stretch it over years)
+const X_SCALE = { time: true, range: (u, min, max) => (min === null ? [0, 60] : [Math.min(min, max - 60), max]) };
+
 function width(id) {
   return Math.max(300, $(id).clientWidth || 600);
 }
@@ -64,7 +67,7 @@ function renderAccuracy(acc) {
   if (accChart === null) {
     accChart = new uPlot({
       width: width("acc-chart"), height: 240,
-      scales: { y: { range: [0, 100] } },
+      scales: { x: X_SCALE, y: { range: [0, 100] } },
       series: [{}, { label: `accuracy, last ${acc.window} labeled frames (%)`, stroke: "#2f7de1", width: 2, spanGaps: true }],
       axes: [{}, { label: "%" }],
       hooks: { draw: [drawSwitches] },
@@ -91,7 +94,7 @@ function renderSnr(snr, devices) {
     const series = [{}];
     for (let i = 0; i < k; i++) series.push({ label: `device ${i} estimated`, stroke: COLORS[i % COLORS.length], width: 2, spanGaps: true });
     for (let i = 0; i < k; i++) series.push({ label: `device ${i} set`, stroke: COLORS[i % COLORS.length], dash: [4, 4], width: 1 });
-    snrChart = new uPlot({ width: width("snr-chart"), height: 220, series, axes: [{}, { label: "dB" }] }, data, $("snr-chart"));
+    snrChart = new uPlot({ width: width("snr-chart"), height: 220, series, scales: { x: X_SCALE }, axes: [{}, { label: "dB" }] }, data, $("snr-chart"));
     snrSeries = k;
   } else {
     snrChart.setData(data);
