@@ -268,6 +268,34 @@ def test_dashboard_served_over_zenoh_page_stream_restarts_and_garbage(zenoh_net)
             monitor.close()
 
 
+def test_dashboard_command_connects_serves_and_stops_on_sigterm(zenoh_net):
+    ep, _router, pub = zenoh_net
+    port = free_port()
+    url = f"http://127.0.0.1:{port}/"
+    p = subprocess.Popen([sys.executable, "-m", "edge_emulator", "dashboard", "--connect", ep, "--system", "lab",
+                          "--dashboard-port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    try:
+        token = pub.liveliness().declare_token(KeySpace("lab").alive("device", "3"))
+
+        def devices():
+            assert p.poll() is None, p.stdout.read()
+            try:
+                return json.loads(_get(url + "api/snapshot")[2])["devices"]
+            except OSError:
+                return None
+
+        assert wait_for(devices, 60, step=0.2) == [{**devices()[0], "id": 3, "alive": True}]
+        token.undeclare()
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(20) == 0
+        assert f"dashboard: {url}" in p.stdout.read()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(10)
+
+
 def test_dashboard_port_taken_is_one_line_error():
     state = DashboardState()
     with DashboardServer(state, "127.0.0.1", 0) as server:
