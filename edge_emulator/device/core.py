@@ -11,6 +11,10 @@ no label.
 
 Weight updates arrive as signed bundles and commits (:class:`VersionManager`); the compressor of
 a new version is used from its commit's switch frame on, exactly.
+
+A *replay* device (``backbone=False``) skips E_SRE: it is given the frame's cached backbone
+feature ``f`` (:meth:`DeviceCore.process_features`) and runs everything after it as a real
+device does, so one process can emulate many cameras (``edge-emu device --replay --ids``).
 """
 
 from __future__ import annotations
@@ -45,19 +49,19 @@ def device_state(system: EdgeInferenceSystem, k: int) -> dict[str, torch.Tensor]
 class DeviceCore:
     def __init__(self, system: EdgeInferenceSystem, k: int, *, key: bytes, rejects, snr_db: float | None = None,
                  offer_every: int = 0, seed: int = 0, system_id: str | None = None, base: str | None = None,
-                 state_path=None) -> None:
-        if system.extractor is None:
+                 state_path=None, backbone: bool = True) -> None:
+        if backbone and system.extractor is None:
             raise ValueError("a device needs the backbone (load the checkpoint with its extractor)")
         if not 0 <= k < system.cfg.num_devices:
             raise ValueError(f"device index {k} outside 0..{system.cfg.num_devices - 1}")
         self.k = k
         self.cfg = system.cfg
-        self.extractor = system.extractor.eval()
+        self.extractor = system.extractor.eval() if backbone else None
         self.compressor = system.compressors.devices[k].eval()
         self.snr_db = float(self.cfg.snr_db[k] if snr_db is None else snr_db)
         self.link = system.device_link(k, self.snr_db).eval()
         self.offer_every = int(offer_every)
-        torch.manual_seed(seed * 1009 + k)  # this process's channel-noise draws
+        self.noise = torch.Generator().manual_seed(seed * 1009 + k)  # this device's channel-noise draws
         # the frozen source feature standardisation of this device (random-init backbones only)
         self.norm = bool(system.normalizer.enabled)
         self.mean = system.normalizer.mean[k].detach().clone()
@@ -82,19 +86,35 @@ class DeviceCore:
     @torch.inference_mode()
     def encode_view(self, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """uint8 [3, v, v] view -> (f [a_in], z_hat [a_out]) with the active compressor."""
-        f = self.extractor(preprocess(view.unsqueeze(0)))  # [1, a_in]
+        f = self.extractor(preprocess(view.unsqueeze(0)))[0]  # [a_in]
+        return f, self.encode_feature(f)
+
+    @torch.inference_mode()
+    def encode_feature(self, f: torch.Tensor) -> torch.Tensor:
+        """Backbone feature f [a_in] -> channel output z_hat [a_out] (active compressor, own link)."""
+        f = f.float().unsqueeze(0)
         fn = (f - self.mean) / self.std if self.norm else f
         z = self.compressor(fn)  # [1, a_out], unit power (tanh-bounded for digital)
-        z_hat = self.link(z.unsqueeze(1))[:, 0]  # the one-device link expects [B, 1, a]
-        return f[0], z_hat[0]
+        return self.link(z.unsqueeze(1), generator=self.noise)[0, 0]  # the one-device link expects [B, 1, a]
 
     def process(self, frame: int, view: torch.Tensor, label: int | None = None,
                 t_capture: float | None = None) -> tuple[bytes, bytes | None]:
-        """One frame: (features envelope, offer envelope or None)."""
+        """One frame from the camera's view: (features envelope, offer envelope or None)."""
         t_capture = time.time() if t_capture is None else t_capture
         self.vm.advance(frame)  # switch exactly at the commit's frame
-        version = self.vm.active
         f, z_hat = self.encode_view(view)
+        return self._envelopes(frame, f, z_hat, label, t_capture)
+
+    def process_features(self, frame: int, f: torch.Tensor, label: int | None = None,
+                         t_capture: float | None = None) -> tuple[bytes, bytes | None]:
+        """One frame from its cached backbone feature f [a_in] (a replay device)."""
+        t_capture = time.time() if t_capture is None else t_capture
+        self.vm.advance(frame)
+        return self._envelopes(frame, f, self.encode_feature(f), label, t_capture)
+
+    def _envelopes(self, frame: int, f: torch.Tensor, z_hat: torch.Tensor, label: int | None,
+                   t_capture: float) -> tuple[bytes, bytes | None]:
+        version = self.vm.active
         feat = encode("features", frame=int(frame), device=self.k, version=version, t_capture=t_capture,
                       t_send=time.time(), z=z_hat.float().contiguous().numpy(),
                       label=None if label is None else int(label))

@@ -1,13 +1,23 @@
-"""`edge-emu device`: device k as its own process on the Zenoh network.
+"""`edge-emu device`: one camera, or many replayed ones, as a process on the Zenoh network.
 
-Publishes ``device/<k>/features`` (every frame) and ``device/<k>/offer`` (every
-``offer_every``-th frame while the adaptation service is collecting); subscribes to its
-rollout bundles ``rollout/*/device/<k>``, the commits ``rollout/commit`` and the adaptation
-service's ``adapter/status``; declares ``alive/device/<k>``. It fetches the latest rollout when it
-starts and then polls for it every ``poll_s`` seconds (and at once when the adapter announces a
-committed version it does not run), so a device restarted while the adapter was down reaches
-the current version once the adapter is back. It starts streaming when every
-device and the server are up (or after ``wait_peers`` seconds), at the shared clock's next frame.
+Every device id k the process hosts (:class:`DeviceAgent`) publishes ``device/<k>/features``
+(every frame) and ``device/<k>/offer`` (every ``offer_every``-th frame while the adaptation
+service is collecting); subscribes to its rollout bundles ``rollout/*/device/<k>`` and the
+commits ``rollout/commit``; publishes its own status on ``status/device/<k>`` and declares
+``alive/device/<k>``. It fetches the latest rollout when it starts and then polls for it every
+``poll_s`` seconds (and at once when the adapter announces a committed version it does not run),
+so a device restarted while the adapter was down reaches the current version once the adapter
+is back. Streaming starts when every device and the server are up (or after ``wait_peers``
+seconds), at the shared clock's next frame.
+
+Two frame sources, one loop:
+
+* the camera (default, one id, ``--index``): frame n's scene -> this device's view -> the
+  backbone E_SRE -> compressor -> link (:class:`ViewSource`);
+* ``--replay`` (any ids, ``--ids 0-63``): the same stream's backbone features from the feature
+  cache (extracted once), then the same compressor and link per device (:class:`FeatureSource`).
+  The keys, envelopes, statuses and tokens are those of real devices, so the server and the
+  adaptation service cannot tell them apart; one process emulates many cameras.
 """
 
 from __future__ import annotations
@@ -17,6 +27,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ..transport import KeySpace, WireError, ZenohConfig, decode, device_index, load_key, safe_callback
 from ..emulator.common import FrameClock, FrameRanges, ProcessRuntime, limit_threads
@@ -43,13 +55,15 @@ class DeviceOptions:
     offer_every: int = 1
     seed: int = 0
     parent_pid: int | None = None
-    stats: Path | None = None
+    stats: Path | None = None  # with several ids: one file per id (``{k}`` in the name, or ``-<k>`` added)
     wait_peers: float = 60.0
     max_lag: float = 2.0
     duration: float | None = None
     insecure_dev_key: bool = False
-    state_file: Path | None = None  # the highest version accepted, persisted (replays refused after a restart)
+    state_file: Path | None = None  # the highest version accepted, persisted (per id like ``stats``)
     poll_s: float = 2.0  # ask the adapter's queryable for the latest commit this often
+    replay: bool = False  # cached backbone features instead of the camera (see FeatureSource)
+    ids: list[int] | None = None  # the device ids this process hosts (default: [index])
 
 
 def default_target(folder, source: str | None) -> str:
@@ -59,132 +73,254 @@ def default_target(folder, source: str | None) -> str:
     return next(d for d in folder.domains if d != source)
 
 
+def parse_ids(ids: str | None, index: int | None, replay: bool) -> list[int]:
+    """The device ids a process hosts: ``--index k`` alone, or ``--replay --ids`` (``0-63``,
+    ``0,2,5-7``); sorted, distinct. ConfigError on anything else."""
+    from ..config import ConfigError
+
+    if ids is None:
+        if index is None:
+            raise ConfigError("give --index k (one camera), or --replay --ids A-B (replayed devices)")
+        if index < 0:
+            raise ConfigError(f"--index must be >= 0, got {index}")
+        return [index]
+    if not replay:
+        raise ConfigError("--ids needs --replay (a camera process runs one backbone for one device)")
+    if index is not None:
+        raise ConfigError("give --index or --ids, not both")
+    out: set[int] = set()
+    for part in ids.split(","):
+        a, sep, b = part.strip().partition("-")
+        try:
+            lo, hi = int(a), int(b) if sep else int(a)
+        except ValueError:
+            raise ConfigError(f"--ids: {part.strip()!r} is not a device id or a range A-B") from None
+        if lo < 0 or hi < lo or hi - lo > 4096:
+            raise ConfigError(f"--ids: bad range {part.strip()!r} (ids >= 0, A <= B)")
+        out.update(range(lo, hi + 1))
+    return sorted(out)
+
+
+def per_id_path(path: Path | None, k: int, many: bool) -> Path | None:
+    """``path`` for device k: as given for one id; ``{k}`` filled in, or ``-<k>`` before the suffix."""
+    if path is None or not many:
+        return path
+    p = Path(path)
+    if "{k}" in p.name:
+        return p.with_name(p.name.replace("{k}", str(k)))
+    return p.with_name(f"{p.stem}-{k}{p.suffix}")
+
+
+class ViewSource:
+    """The camera: each frame's view, through the device's backbone."""
+
+    backbone = True
+
+    def __init__(self, stream) -> None:
+        self.stream = stream
+
+    def envelopes(self, core, frame: int, t_capture: float) -> tuple[bytes, bytes | None] | None:
+        view, label = self.stream.view(frame, core.k)
+        return None if view is None else core.process(frame, view, label, t_capture)
+
+
+class FeatureSource:
+    """The replayed stream's backbone features, from the feature cache: frame n is scene
+    ``order[n mod N]`` (the permutation :class:`~edge_emulator.emulator.stream.TargetStream`
+    uses), device k's feature ``x[scene, k]``."""
+
+    backbone = False
+
+    def __init__(self, x, y, order: np.ndarray) -> None:
+        self.x, self.y, self.order = x, y, order
+
+    def envelopes(self, core, frame: int, t_capture: float) -> tuple[bytes, bytes | None]:
+        i = int(self.order[frame % len(self.order)])
+        return core.process_features(frame, self.x[i, core.k], int(self.y[i]), t_capture)
+
+
+def feature_source(system, meta: dict, folder, domain: str, o: DeviceOptions) -> FeatureSource:
+    """The target stream's cached backbone features (extracted once into the user's cache)."""
+    from ..emulator.stream import TargetStream
+    from ..pipeline import Extractor, domain_features
+
+    stream = TargetStream(folder, domain, max_per_class=o.max_per_class, seed=o.seed,
+                          num_views=system.cfg.num_devices, image_size=system.cfg.image_size,
+                          view_size=system.cfg.view_size)
+    ex = Extractor(system.extractor, system.cfg.backbone, system.cfg.weights, meta.get("weights_identity", ""))
+    fs = domain_features(folder, [domain], ex, system.cfg, max_per_class=o.max_per_class)[domain]
+    if len(fs) != len(stream):  # unreadable images were left out of the cache: replay what is there
+        log.warning("%s: %d of %d scenes in the cache; replaying those", domain, len(fs), len(stream))
+        order = np.random.default_rng([int(o.seed), 7411]).permutation(len(fs))
+    else:
+        order = stream.order
+    return FeatureSource(fs.x, fs.y, order)
+
+
+class DeviceAgent:
+    """One device id on a (possibly shared) session: its core, publishers, rollout
+    subscriptions and poller, its status on ``status/device/<k>`` and its liveliness token."""
+
+    def __init__(self, session, ks: KeySpace, system, k: int, key: bytes, o: DeviceOptions, domain: str,
+                 many: bool, backbone: bool) -> None:
+        from .core import DeviceCore
+
+        self.k, self.ks = k, ks
+        self.rt = ProcessRuntime("device", str(k), ks, stats_path=per_id_path(o.stats, k, many))
+        # refusals are counted in this device's own status
+        self.core = core = DeviceCore(system, k, key=key, rejects=self.rt.rejects, snr_db=o.snr,
+                                      offer_every=o.offer_every, seed=o.seed, system_id=o.system,
+                                      state_path=per_id_path(o.state_file, k, many), backbone=backbone)
+        self.counters = {"frames_sent": 0, "offers_sent": 0, "skipped": 0, "unreadable": 0}
+        self.sent = FrameRanges()
+        self.state = "starting"
+        self.fps, self.t0, self.domain = o.fps, o.t0, domain
+        self.rt.status_fn, self.rt.stats_fn = self.status, self.stats
+        self.rt.attach(session)
+        self.pub_f = block_publisher(session, ks.features(self.k))
+        self.pub_o = block_publisher(session, ks.offer(self.k))
+        vm, rej = core.vm, self.rt.rejects
+        self.subs = [session.declare_subscriber(ks.rollout_device_all(self.k), safe_callback(self._on_bundle, rej, name="bundle")),
+                     session.declare_subscriber(ks.rollout_commit(), safe_callback(lambda s: vm.on_commit(s.payload), rej, name="commit"))]
+        # the latest rollout, if this device (re)starts after one
+        fetch(session, ks.rollout_device_all(self.k), lambda p, k: safe_callback(lambda: vm.on_bundle(p), rej, name="fetch bundle")())
+        fetch(session, ks.rollout_commit(), lambda p, k: safe_callback(lambda: vm.on_commit(p), rej, name="fetch commit")())
+        # and for ever after: a commit this device missed (the adapter was down when it restarted)
+        self.poller = RolloutPoller(session, vm, ks.rollout_device_all(self.k), ks.rollout_commit(), rej,
+                                    period_s=o.poll_s, on_staged=self.rt.request_status).start()
+        self.rt.declare_alive()
+
+    def _on_bundle(self, sample) -> None:
+        if device_index(str(sample.key_expr)) != self.k:
+            raise WireError("wrong_party", "bundle for another device")
+        if self.core.vm.on_bundle(sample.payload) is not None:
+            self.rt.request_status()  # the acknowledgement the adapter waits for
+
+    def status(self) -> dict[str, Any]:
+        s = self.core.status()
+        s["counters"].update(self.counters)
+        s.update(state=self.state, fps=self.fps, t0=self.t0)  # the clock the server and adapter may adopt
+        s["info"].update(domain=self.domain)
+        return s
+
+    def stats(self) -> dict[str, Any]:
+        return {"device": self.k, "domain": self.domain, "fps": self.fps, "snr_db": self.core.snr_db, **self.counters,
+                "sent_ranges": self.sent.to_list(), "version": self.core.vm.active, "versions": self.core.vm.history,
+                "state": self.state}
+
+    def set_state(self, state: str) -> None:
+        self.state = state
+        self.rt.publish_status(force=True)
+
+    def send(self, source, frame: int, offers_wanted: bool) -> None:
+        before = self.core.vm.active
+        out = source.envelopes(self.core, frame, time.time())
+        if out is None:
+            self.counters["unreadable"] += 1
+            return
+        if self.core.vm.active != before:
+            self.rt.request_status()  # the switch, confirmed at once
+        feat, offer = out
+        self.pub_f.put(feat)
+        self.sent.add(frame)
+        self.counters["frames_sent"] += 1
+        if offer is not None and offers_wanted:
+            self.pub_o.put(offer)
+            self.counters["offers_sent"] += 1
+
+    def close(self) -> None:
+        self.state = "stopped"
+        self.poller.stop()
+        for s in self.subs:
+            s.undeclare()
+        self.rt.close()
+
+
 def run_device(o: DeviceOptions) -> dict[str, Any]:
     from ..checkpoint import load_checkpoint
     from ..pipeline import open_dataset
-    from .core import DeviceCore
     from ..emulator.stream import TargetStream
 
+    ids = list(o.ids) if o.ids else [o.index]
+    if len(ids) > 1 and not o.replay:
+        raise ValueError("several --ids need --replay (a camera process runs one backbone for one device)")
     ks = KeySpace(o.system)
-    rt = ProcessRuntime("device", str(o.index), ks, parent_pid=o.parent_pid, stats_path=o.stats)
-    rt.install_signals()
+    host = ProcessRuntime("device", str(ids[0]) if len(ids) == 1 else f"{ids[0]}-{ids[-1]}", ks, parent_pid=o.parent_pid)
+    host.install_signals()
     key = load_key(o.key, key_file=o.key_file, allow_insecure_default=o.insecure_dev_key)
     limit_threads()
     system, meta = load_checkpoint(o.checkpoint, with_extractor=True)
+    K = system.cfg.num_devices
+    if any(not 0 <= k < K for k in ids) or len(set(ids)) != len(ids):
+        raise ValueError(f"device ids {ids} must be distinct and within 0..{K - 1} (the checkpoint has {K} devices)")
     folder = open_dataset(o.data if o.data is not None else meta.get("data"), per_class=o.builtin_per_class)
     if list(folder.classes) != list(system.cfg.classes):
         raise ValueError(f"the stream's classes {folder.classes} differ from the checkpoint's {system.cfg.classes}")
     domain = o.domain or default_target(folder, meta.get("source"))
-    stream = TargetStream(folder, domain, max_per_class=o.max_per_class, seed=o.seed,
-                          num_views=system.cfg.num_devices, image_size=system.cfg.image_size,
-                          view_size=system.cfg.view_size)
-    core = DeviceCore(system, o.index, key=key, rejects=rt.rejects, snr_db=o.snr, offer_every=o.offer_every,
-                      seed=o.seed, system_id=o.system, state_path=o.state_file)
-    clock = FrameClock(o.fps, o.t0)
-    sent = FrameRanges()
-    counters = {"frames_sent": 0, "offers_sent": 0, "skipped": 0, "unreadable": 0}
-    adapter_state = {"state": None}
-    state = {"state": "starting"}
-
-    def status() -> dict[str, Any]:
-        s = core.status()
-        s["counters"].update(counters)
-        s.update(state=state["state"], fps=o.fps, t0=o.t0)  # the clock the server and adapter may adopt
-        s["info"].update(domain=domain)
-        return s
-
-    def stats() -> dict[str, Any]:
-        return {"device": o.index, "domain": domain, "fps": o.fps, "snr_db": core.snr_db, **counters,
-                "sent_ranges": sent.to_list(), "version": core.vm.active, "versions": core.vm.history,
-                "state": state["state"]}
-
-    rt.status_fn, rt.stats_fn = status, stats
-    session = rt.open(ZenohConfig(connect=o.connect))
+    if o.replay:
+        source = feature_source(system, meta, folder, domain, o)
+    else:
+        source = ViewSource(TargetStream(folder, domain, max_per_class=o.max_per_class, seed=o.seed,
+                                         num_views=K, image_size=system.cfg.image_size, view_size=system.cfg.view_size))
+    session = host.open(ZenohConfig(connect=o.connect), status=False)
+    agents: list[DeviceAgent] = []
     try:
-        pub_f = block_publisher(session, ks.features(o.index))
-        pub_o = block_publisher(session, ks.offer(o.index))
+        for k in ids:
+            agents.append(DeviceAgent(session, ks, system, k, key, o, domain, len(ids) > 1, source.backbone))
+        stream_frames(session, ks, host, agents, source, o, K)
+    finally:
+        for a in agents:
+            a.close()
+        host.close()
+    return agents[0].stats() if len(agents) == 1 else {"devices": [a.stats() for a in agents]}
 
-        def on_bundle(sample) -> None:
-            if device_index(str(sample.key_expr)) != o.index:
-                raise WireError("wrong_party", "bundle for another device")
-            if core.vm.on_bundle(sample.payload) is not None:
-                rt.request_status()  # the acknowledgement the adapter waits for
 
-        def on_commit(sample) -> None:
-            core.vm.on_commit(sample.payload)
+def stream_frames(session, ks: KeySpace, host: ProcessRuntime, agents: list[DeviceAgent], source,
+                  o: DeviceOptions, K: int) -> None:
+    """Wait for the peers, then send every agent's view of each frame at the shared clock."""
+    adapter_state = {"state": None}
 
-        def on_adapter(sample) -> None:
-            msg = decode(sample.payload, "adapter_status")
-            adapter_state["state"] = msg["state"]
-            if msg["state"] == "committed" and msg["version"] > core.vm.active and poller is not None:
-                poller.poke()  # the adapter is (back) on a version this device does not run: ask now
+    def on_adapter(sample) -> None:
+        msg = decode(sample.payload, "adapter_status")
+        adapter_state["state"] = msg["state"]
+        for a in agents:
+            if msg["state"] == "committed" and msg["version"] > a.core.vm.active:
+                a.poller.poke()  # the adapter is (back) on a version this device does not run: ask now
 
-        poller = None
-        subs = [session.declare_subscriber(ks.rollout_device_all(o.index), safe_callback(on_bundle, rt.rejects, name="bundle")),
-                session.declare_subscriber(ks.rollout_commit(), safe_callback(on_commit, rt.rejects, name="commit")),
-                session.declare_subscriber(ks.adapter_status(), safe_callback(on_adapter, rt.rejects, name="adapter_status"))]
-        alive = AliveTracker(session, ks, rt.rejects)
-
-        def catch_up() -> None:  # the latest rollout, if this device (re)starts after one
-            fetch(session, ks.rollout_device_all(o.index), lambda p, k: safe_callback(
-                lambda: core.vm.on_bundle(p), rt.rejects, name="fetch bundle")())
-            fetch(session, ks.rollout_commit(), lambda p, k: safe_callback(
-                lambda: core.vm.on_commit(p), rt.rejects, name="fetch commit")())
-
-        catch_up()
-        # and for ever after: a commit this device missed (the adapter was down when it restarted)
-        poller = RolloutPoller(session, core.vm, ks.rollout_device_all(o.index), ks.rollout_commit(), rt.rejects,
-                               period_s=o.poll_s, on_staged=rt.request_status).start()
-        rt.declare_alive()
-        state["state"] = "waiting"
-        rt.publish_status(force=True)
+    sub = session.declare_subscriber(ks.adapter_status(), safe_callback(on_adapter, host.rejects, name="adapter_status"))
+    alive = AliveTracker(session, ks, host.rejects)
+    try:
+        for a in agents:
+            a.set_state("waiting")
         t_wait = time.monotonic()
-        K = system.cfg.num_devices
-        while not rt.stop.is_set() and o.wait_peers > 0 and time.monotonic() - t_wait < o.wait_peers:
+        while not host.stop.is_set() and o.wait_peers > 0 and time.monotonic() - t_wait < o.wait_peers:
             if len(alive.devices() & set(range(K))) >= K and alive.ids("server"):
                 break
-            rt.tick()
-            rt.stop.wait(0.05)
-        state["state"] = "streaming"
-        rt.publish_status(force=True)  # its clock (fps, t0) reaches the server before its first frame
+            host.stop.wait(0.05)
+        for a in agents:
+            a.set_state("streaming")  # its clock (fps, t0) reaches the server before its first frame
+        clock = FrameClock(o.fps, o.t0)
         t_start = time.time()
         nxt = clock.frame_at(time.time() + 0.25) + 1
-        while not rt.stop.is_set():
+        while not host.stop.is_set():
             if o.duration is not None and time.time() - t_start >= o.duration:
                 break
-            due = clock.time_of(nxt)
-            now = time.time()
+            due, now = clock.time_of(nxt), time.time()
             if now < due:
-                rt.tick()
-                if rt.stop.wait(min(due - now, 0.1)):
+                for a in agents:
+                    a.rt.tick()
+                if host.stop.wait(min(due - now, 0.1)):
                     break
                 continue
             if now - due > o.max_lag:  # fell too far behind: skip to the present (a real camera drops)
                 jump = clock.frame_at(now)
-                counters["skipped"] += jump - nxt
+                for a in agents:
+                    a.counters["skipped"] += jump - nxt
                 nxt = jump
-            t_cap = time.time()
-            view, label = stream.view(nxt, o.index)
-            if view is None:
-                counters["unreadable"] += 1
-            else:
-                before = core.vm.active
-                feat, offer = core.process(nxt, view, label, t_cap)
-                if core.vm.active != before:
-                    rt.request_status()  # the switch, confirmed at once
-                pub_f.put(feat)
-                sent.add(nxt)
-                counters["frames_sent"] += 1
-                if offer is not None and adapter_state["state"] in (None, "idle", "collecting"):
-                    pub_o.put(offer)
-                    counters["offers_sent"] += 1
+            offers = adapter_state["state"] in (None, "idle", "collecting")
+            for a in agents:
+                a.send(source, nxt, offers)
             nxt += 1
-            rt.tick()
-        state["state"] = "stopped"
-        poller.stop()
-        alive.undeclare()
-        for s in subs:
-            s.undeclare()
     finally:
-        rt.close()
-    return stats()
+        alive.undeclare()
+        sub.undeclare()

@@ -238,6 +238,7 @@ class ProcessRuntime:
         self.stop = threading.Event()
         self.rejects = RejectCounter()
         self.session = None
+        self._owns_session = False
         self._token = None  # keep a reference: a collected token is undeclared
         self._status_pub = None
         self.stats_path = Path(stats_path) if stats_path else None
@@ -278,22 +279,30 @@ class ProcessRuntime:
                 return
 
     # -- zenoh -----------------------------------------------------------------------------
-    def open(self, zcfg) -> Any:
+    def open(self, zcfg, *, status: bool = True) -> Any:
+        """Open this process's session (and this party's status publisher, unless ``status=False``:
+        a host of many parties, :meth:`attach`)."""
         import dataclasses
 
         from ..transport import open_session
 
-        import zenoh
-
         extra = zenoh_extra_json5()
         if extra is not None:
             zcfg = dataclasses.replace(zcfg, extra_json5=extra)
-        self.session = open_session(zcfg)
-        self._status_pub = self.session.declare_publisher(status_key(self.ks, self.role, self.id),
-                                                          congestion_control=zenoh.CongestionControl.BLOCK)
+        self.session, self._owns_session = open_session(zcfg), True
+        return self.attach(self.session) if status else self.session
+
+    def attach(self, session) -> Any:
+        """Run on a session opened elsewhere (many emulated parties in one process): declare this
+        party's status publisher on it; :meth:`close` leaves the session open."""
+        import zenoh
+
+        self.session = session
+        self._status_pub = session.declare_publisher(status_key(self.ks, self.role, self.id),
+                                                     congestion_control=zenoh.CongestionControl.BLOCK)
         if self.status_fn is not None:
             self.start_status_thread()
-        return self.session
+        return session
 
     def declare_alive(self) -> None:
         self._token = self.session.liveliness().declare_token(self.ks.alive(self.role, self.id))
@@ -314,12 +323,12 @@ class ProcessRuntime:
             except Exception:  # noqa: BLE001
                 pass
             self._token = None
-        if self.session is not None:
+        if self.session is not None and self._owns_session:
             try:
                 self.session.close()
             except Exception:  # noqa: BLE001
                 pass
-            self.session = None
+        self.session = None
 
     # -- status and stats ------------------------------------------------------------------
     def publish_status(self, force: bool = False) -> None:
@@ -384,7 +393,8 @@ class ProcessRuntime:
 def setup_process_logging(role: str, pid: str, verbose: bool = False) -> None:
     import sys
 
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, stream=sys.stderr,
+    # INFO with -v, and whenever stderr is not a terminal (a log file, the journal): the log is the progress
+    logging.basicConfig(level=logging.INFO if verbose or not sys.stderr.isatty() else logging.WARNING, stream=sys.stderr,
                         format=f"%(asctime)s {role}/{pid} %(levelname)s %(name)s: %(message)s", force=True)
 
 
