@@ -1,25 +1,26 @@
-"""Edge-server throughput and CPU per frame from pre-made features (target (c)), measured.
+"""Edge-server throughput and CPU per feature message, beside a bare subscriber's in the same run.
 
-    python bench/bench_server.py [--devices 4,16,64] [--publishers 2] [--seconds 8]
-                                 [--rate 0] [--repeat 3] [--out runs/bench/server.json]
+    python bench/bench_server.py [--devices 4,16,64,256] [--publishers 2] [--seconds 5]
+                                 [--rate 0] [--repeat 1] [--out FILE.json] [--plot FILE.png]
 
-The real ``edge-emu server`` process (its own OS process, a fresh checkpoint with K devices and
-untrained heads) behind the real ``edge-emu router``; ``--publishers`` publisher processes put
-pre-encoded ``features`` envelopes for K emulated devices (every key ``device/<k>/features``),
-each publisher a disjoint set of frame ids with all K views of each of its frames, so the
-server can complete every frame.  Publishers use congestion control BLOCK, as the devices do:
-when the server falls behind, publishers wait instead of dropping, so "as fast as possible"
-(``--rate 0``) measures what the server drains.  ``--rate R`` paces the publishers at R
-feature messages/s in total instead.
+For each K, two sinks in turn behind the real ``edge-emu router``, fed by the same
+``--publishers`` publisher processes (pre-encoded ``features`` envelopes of K emulated devices on
+every key ``device/<k>/features``, each publisher a disjoint set of frame ids with all K views of
+each of its frames, congestion control BLOCK as the devices use, so "as fast as possible"
+(``--rate 0``) measures what the sink drains; ``--rate R`` paces them at R messages/s in total):
 
-Measured over the steady part of each run (the first second and the tail excluded), from the
-server's own status messages (counters ``views`` = feature messages accepted, ``decoded`` =
-frames decoded) and /proc/<server pid>/stat (user+system CPU of all its threads):
+* ``server``: the real ``edge-emu server`` process (a fresh checkpoint with K devices and
+  untrained heads; its frame clock puts the publishers' frames inside its window), which
+  decodes every frame and publishes one prediction per frame;
+* ``bare``: a process with one Zenoh subscriber on the same keys whose Python callback only
+  takes the payload's bytes and counts: the ceiling of a Python Zenoh receiver on this machine.
 
-* ``views_per_s``: feature messages (one device's features of one frame) per second;
-* ``frames_per_s``: K-view frames decoded per second (= views_per_s / K);
-* ``cpu_us_per_view`` / ``cpu_us_per_frame``: server CPU time per message / per frame;
-* ``server_cpu_util``: server CPU seconds per wall second (1.0 = one core).
+Measured over the steady part of each run (the first second and the tail excluded): messages
+taken (the server's ``views`` counter from its status messages; the bare sink's count), and
+/proc/<pid>/stat (user+system CPU of all the sink's threads). Per run: ``messages_per_s``,
+``cpu_us_per_message``, ``cpu_util`` (CPU seconds per wall second), ``sent``, ``received``,
+``lost``. Per K in ``summary``: the server's ``messages_per_s`` and ``cpu_us_per_message``,
+``bare_messages_per_s``, ``bare_cpu_us_per_message`` and ``throughput_vs_bare`` (the ratio).
 
 Loopback only, multicast scouting off; every run bounded by ``--seconds`` (+ start-up).
 """
@@ -38,7 +39,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import (  # noqa: E402
-    Proc, busy_fraction, child_env, cli, machine, make_checkpoint, proc_cpu_seconds, spread, start_router, write_result,
+    Proc, busy_fraction, child_env, cli, loadavg, machine, make_checkpoint, proc_cpu_seconds, spread, start_router,
+    write_result,
 )
 
 FRAME_BASE = 1 << 33  # frame ids >= 2**32 are msgpack uint64: a fixed 8-byte field to patch
@@ -111,56 +113,104 @@ def publisher(ep: str, K: int, a_out: int, p: int, P: int, rate: float, seconds:
             pb.undeclare()
 
 
-def one_run(K: int, P: int, rate: float, seconds: float, work: Path, log_dir: Path) -> dict:
-    import zenoh  # noqa: F401
+def bare_sink(ep: str, system: str, count, stop) -> None:
+    """The ceiling: one subscriber on every device's features that takes the bytes and counts."""
+    from edge_emulator.transport import KeySpace, ZenohConfig, open_session
 
+    def on(sample) -> None:
+        sample.payload.to_bytes()
+        count.value += 1  # one writer: zenoh runs one subscriber's callbacks one at a time
+
+    with open_session(ZenohConfig(connect=[ep])) as s:
+        sub = s.declare_subscriber(KeySpace(system).features_all(), on)
+        stop.wait(600)
+        sub.undeclare()
+
+
+class Sink:
+    """The process under test and how to read how many messages it has taken so far."""
+
+    def __init__(self, kind: str, K: int, ep: str, ck: Path, log_dir: Path, ctx) -> None:
+        self.kind, self.samples, self.lock = kind, [], threading.Lock()
+        self.extra: dict = {}
+        if kind == "server":
+            # the shared frame clock puts frame FRAME_BASE at the present (frame ids are checked against it)
+            t0 = time.time() - FRAME_BASE / CLOCK_FPS
+            self.proc = Proc(f"server-K{K}", cli("server", "--checkpoint", str(ck), "--connect", ep,
+                                                 "--deadline-ms", "5000", "--fps", str(CLOCK_FPS), "--t0", repr(t0),
+                                                 "--frame-window", "3600"), log_dir, child_env())
+            self.pid = self.proc.pid
+        else:
+            self.count, self.stop = ctx.Value("q", 0, lock=False), ctx.Event()
+            self.proc = ctx.Process(target=bare_sink, args=(ep, "default", self.count, self.stop), daemon=True)
+            self.proc.start()
+            self.pid = self.proc.pid
+
+    def on_status(self, sample) -> None:
+        """The server's status messages: its ``views`` counter, with its CPU at that moment."""
+        from edge_emulator.transport import decode
+
+        try:
+            m = decode(sample.payload, "status")
+        except Exception:  # noqa: BLE001
+            return
+        if m["role"] != "server":
+            return
+        try:
+            cpu = proc_cpu_seconds(self.pid)
+        except OSError:
+            return
+        c = m.get("counters") or {}
+        with self.lock:
+            self.samples.append((time.monotonic(), cpu, int(c.get("views", 0))))
+            self.extra = {"counters": c, "rejected": m.get("rejected") or {}}
+
+    def poll(self) -> None:
+        """The bare sink: its count and CPU, read from here."""
+        with self.lock:
+            self.samples.append((time.monotonic(), proc_cpu_seconds(self.pid), int(self.count.value)))
+
+    def taken(self) -> int:
+        """Messages taken, refused or late so far (everything the sink is done with)."""
+        with self.lock:
+            n = self.samples[-1][2] if self.samples else 0
+            c = self.extra.get("counters", {})
+            return n + c.get("late_views", 0) + sum(self.extra.get("rejected", {}).values())
+
+    def close(self) -> None:
+        if self.kind == "server":
+            self.proc.stop()
+        else:
+            self.stop.set()
+            self.proc.join(10)
+            if self.proc.is_alive():
+                self.proc.terminate()
+
+
+def one_run(kind: str, K: int, P: int, rate: float, seconds: float, work: Path, log_dir: Path) -> dict:
+    from edge_emulator.config import SystemConfig
     from edge_emulator.emulator.common import status_all
-    from edge_emulator.transport import KeySpace, ZenohConfig, decode, free_port, open_session
+    from edge_emulator.transport import KeySpace, ZenohConfig, free_port, open_session
+
+    from edge_emulator.checkpoint import read_config
 
     ck = make_checkpoint(work / f"ckpt-{K}", num_devices=K)
-    a_out = __import__("edge_emulator.checkpoint", fromlist=["read_config"]).read_config(ck)["system"]
-    from edge_emulator.config import SystemConfig
-
-    a_out = SystemConfig.from_dict(a_out).a_out
+    a_out = SystemConfig.from_dict(read_config(ck)["system"]).a_out
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     router = start_router(port, log_dir)
-    server = pubs = None
+    ctx = mp.get_context("spawn")
+    sink = pubs = None
     try:
-        # the shared frame clock puts frame FRAME_BASE at the present (frame ids are checked against it)
-        t0 = time.time() - FRAME_BASE / CLOCK_FPS
-        server = Proc(f"server-K{K}", cli("server", "--checkpoint", str(ck), "--connect", ep,
-                                            "--deadline-ms", "5000", "--fps", str(CLOCK_FPS), "--t0", repr(t0),
-                                            "--frame-window", "3600"), log_dir, child_env())
-        samples: list[tuple[float, float, int, int]] = []  # (t_status, server_cpu, views, decoded)
-        last_status: dict = {}
-        lock = threading.Lock()
-
-        def on_status(sample) -> None:
-            try:
-                m = decode(sample.payload, "status")
-            except Exception:  # noqa: BLE001
-                return
-            if m["role"] != "server":
-                return
-            try:
-                cpu = proc_cpu_seconds(server.pid)
-            except OSError:
-                return
-            c = m.get("counters") or {}
-            with lock:
-                samples.append((time.monotonic(), cpu, int(c.get("views", 0)), int(c.get("decoded", 0))))
-                last_status.clear()
-                last_status.update(counters=c, rejected=m.get("rejected") or {})
-
+        sink = Sink(kind, K, ep, ck, log_dir, ctx)
         with open_session(ZenohConfig(connect=[ep])) as s:
-            s.declare_subscriber(status_all(KeySpace("default")), on_status)
-            end = time.monotonic() + 90
-            while not samples and time.monotonic() < end and server.alive():
-                time.sleep(0.1)
-            if not samples:
-                raise RuntimeError(f"server did not come up:\n{server.tail()}")
-            ctx = mp.get_context("spawn")
+            if kind == "server":
+                s.declare_subscriber(status_all(KeySpace("default")), sink.on_status)
+                end = time.monotonic() + 90
+                while not sink.samples and time.monotonic() < end and sink.proc.alive():
+                    time.sleep(0.1)
+                if not sink.samples:
+                    raise RuntimeError(f"server did not come up:\n{sink.proc.tail()}")
             ready, out, go, close_ok = ctx.Queue(), ctx.Queue(), ctx.Event(), ctx.Event()
             pubs = [ctx.Process(target=publisher, args=(ep, K, a_out, p, P, rate, seconds, "default", ready, go, out,
                                                         close_ok), daemon=True) for p in range(P)]
@@ -170,55 +220,99 @@ def one_run(K: int, P: int, rate: float, seconds: float, work: Path, log_dir: Pa
                 ready.get(timeout=60)
             go.set()
             t_go = time.monotonic()
-            results = [out.get(timeout=seconds + 60) for _ in pubs]
+            done: list = []
+            while len(done) < P:
+                if kind == "bare":
+                    sink.poll()
+                try:
+                    done.append(out.get(timeout=0.25))
+                except Exception:  # noqa: BLE001 - queue.Empty: keep sampling
+                    if time.monotonic() > t_go + seconds + 60:
+                        raise RuntimeError("publishers did not finish") from None
             t_stop = time.monotonic()
-            sent = sum(r[1] for r in results)
-            # drain: wait until the server has taken every view (bounded)
-            end = time.monotonic() + 30
-            while time.monotonic() < end:
-                with lock:
-                    last = samples[-1]
-                c = last_status.get("counters", {})
-                if last[2] + c.get("late_views", 0) + sum(last_status.get("rejected", {}).values()) >= sent:
-                    break
+            sent = sum(r[1] for r in done)
+            end = time.monotonic() + 30  # drain: until the sink has taken every message (bounded)
+            while time.monotonic() < end and sink.taken() < sent:
+                if kind == "bare":
+                    sink.poll()
                 time.sleep(0.25)
             close_ok.set()
-            with lock:
-                ss = list(samples)
+            with sink.lock:
+                ss = list(sink.samples)
         win = [x for x in ss if t_go + 1.0 <= x[0] <= t_stop - 0.25]
         if len(win) < 2:
-            raise RuntimeError("too few status samples in the measurement window")
-        (t1, c1, v1, d1), (t2, c2, v2, d2) = win[0], win[-1]
-        dt, dv, dd, dc = t2 - t1, v2 - v1, d2 - d1, c2 - c1
-        final = ss[-1]
-        return {"devices": K, "publishers": P, "rate_target": rate or "max", "seconds": round(dt, 2),
-                "views_per_s": round(dv / dt), "frames_per_s": round(dd / dt),
-                "cpu_us_per_view": round(dc / dv * 1e6, 1) if dv else None,
-                "cpu_us_per_frame": round(dc / dd * 1e6, 1) if dd else None,
-                "server_cpu_util": round(dc / dt, 2), "sent": sent, "received": final[2],
-                "lost": sent - final[2] - last_status["counters"].get("late_views", 0)
-                - sum(last_status["rejected"].values()),
-                "decoded_total": final[3], "server_counters": last_status["counters"],
-                "server_rejected": last_status["rejected"]}
+            raise RuntimeError("too few samples in the measurement window")
+        (t1, c1, v1), (t2, c2, v2) = win[0], win[-1]
+        dt, dv, dc = t2 - t1, v2 - v1, c2 - c1
+        received = ss[-1][2]
+        counters, rejected = sink.extra.get("counters", {}), sink.extra.get("rejected", {})
+        r = {"sink": kind, "devices": K, "publishers": P, "rate_target": rate or "max", "seconds": round(dt, 2),
+             "messages_per_s": round(dv / dt), "cpu_us_per_message": round(dc / dv * 1e6, 2) if dv else None,
+             "cpu_util": round(dc / dt, 2), "sent": sent, "received": received,
+             "lost": sent - received - counters.get("late_views", 0) - sum(rejected.values())}
+        if kind == "server":
+            r.update(frames_per_s=round(dv / dt / K), server_counters=counters, server_rejected=rejected)
+        return r
     finally:
         if pubs:
             for pr in pubs:
                 pr.join(10)
                 if pr.is_alive():
                     pr.terminate()
-        if server is not None:
-            server.stop()
+        if sink is not None:
+            sink.close()
         router.stop()
+
+
+def summarise(runs: list[dict]) -> dict:
+    out = {}
+    for K in sorted({r["devices"] for r in runs}):
+        srv = [r for r in runs if r["devices"] == K and r["sink"] == "server"]
+        bare = [r for r in runs if r["devices"] == K and r["sink"] == "bare"]
+        m, b = spread([r["messages_per_s"] for r in srv]), spread([r["messages_per_s"] for r in bare])
+        cpu = spread([r["cpu_us_per_message"] for r in srv if r["cpu_us_per_message"] is not None])
+        bare_cpu = spread([r["cpu_us_per_message"] for r in bare if r["cpu_us_per_message"] is not None])
+        out[K] = {"messages_per_s": m, "cpu_us_per_message": cpu,
+                  "bare_messages_per_s": b, "bare_cpu_us_per_message": bare_cpu,
+                  "throughput_vs_bare": round(m["median"] / b["median"], 3) if m["median"] and b["median"] else None,
+                  "lost": [r["lost"] for r in srv]}
+    return out
+
+
+def plot(summary: dict, path: Path, info: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    Ks = sorted(summary)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.4))
+    a1.plot(Ks, [summary[K]["messages_per_s"]["median"] for K in Ks], "o-", label="edge-emu server")
+    a1.plot(Ks, [summary[K]["bare_messages_per_s"]["median"] for K in Ks], "s--", label="bare subscriber")
+    a1.set(xscale="log", xlabel="devices K", ylabel="feature messages / s", title="throughput")
+    a2.plot(Ks, [summary[K]["cpu_us_per_message"]["median"] for K in Ks], "o-", label="edge-emu server")
+    a2.plot(Ks, [summary[K]["bare_cpu_us_per_message"]["median"] for K in Ks], "s--", label="bare subscriber")
+    a2.axhline(15, color="grey", lw=0.8, ls=":", label="target 15 us")
+    a2.set(xscale="log", xlabel="devices K", ylabel="CPU us / message", title="CPU per message", ylim=(0, None))
+    for a in (a1, a2):
+        a.set_xticks(Ks, [str(K) for K in Ks])
+        a.legend(fontsize=8)
+    fig.suptitle(f"{info['cores']} cores, load {info['loadavg_before'][0]:.2f} before", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--devices", default="4,16,64", help="emulated device counts K")
+    ap.add_argument("--devices", default="4,16,64,256", help="emulated device counts K")
     ap.add_argument("--publishers", type=int, default=2)
-    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--rate", type=float, default=0.0, help="total feature messages/s (0: as fast as possible)")
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--sinks", default="server,bare", help="which sinks to measure")
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--plot", type=Path, help="PNG of messages/s and CPU per message against K")
     a = ap.parse_args()
     if not (1 <= a.publishers <= 16 and 0 < a.seconds <= 120 and 1 <= a.repeat <= 10):
         raise SystemExit("bounds: 1..16 publishers, 0..120 s, 1..10 repeats")
@@ -229,22 +323,19 @@ def main() -> None:
         work = Path(tmp)
         for rep in range(a.repeat):
             for K in [int(x) for x in a.devices.split(",")]:
-                r = one_run(K, a.publishers, a.rate, a.seconds, work, work / "logs")
-                r["repeat"] = rep
-                print(f"K={K:3d} rep {rep}: {r['views_per_s']:7d} views/s {r['frames_per_s']:6d} frames/s  "
-                      f"{r['cpu_us_per_view']} us CPU/view  util {r['server_cpu_util']}  lost {r['lost']}",
-                      file=sys.stderr, flush=True)
-                runs.append(r)
-    summary = {}
-    for K in sorted({r["devices"] for r in runs}):
-        rs = [r for r in runs if r["devices"] == K]
-        summary[K] = {"views_per_s": spread([r["views_per_s"] for r in rs]),
-                      "frames_per_s": spread([r["frames_per_s"] for r in rs]),
-                      "cpu_us_per_view": spread([r["cpu_us_per_view"] for r in rs if r["cpu_us_per_view"]]),
-                      "lost": [r["lost"] for r in rs]}
+                for kind in a.sinks.split(","):
+                    r = one_run(kind, K, a.publishers, a.rate, a.seconds, work, work / "logs")
+                    r["repeat"] = rep
+                    print(f"K={K:3d} {kind:6s} rep {rep}: {r['messages_per_s']:7d} msg/s  {r['cpu_us_per_message']} us "
+                          f"CPU/msg  util {r['cpu_util']}  lost {r['lost']}", file=sys.stderr, flush=True)
+                    runs.append(r)
+    summary = summarise(runs)
     info["busy_after"] = round(busy_fraction(1.0), 2)
-    write_result(a.out, {"bench": "server", "args": vars(a) | {"out": str(a.out)}, "machine": info,
-                         "summary": summary, "runs": runs})
+    info["loadavg_after"] = loadavg()
+    if a.plot:
+        plot(summary, a.plot, info)
+    write_result(a.out, {"bench": "server", "args": vars(a) | {"out": str(a.out), "plot": str(a.plot)},
+                         "machine": info, "summary": summary, "runs": runs})
 
 
 if __name__ == "__main__":

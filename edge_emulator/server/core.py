@@ -156,6 +156,7 @@ class ServerCore:
         self._np: dict[int, tuple] = {}
         self.snr = SnrEstimator(self.K, snr_window) if cfg.channel == "analog" else None
         self._cond = threading.Condition()
+        self._decode_lock = threading.Lock()  # decode runs on the views' threads and the main loop
         self.open: "OrderedDict[int, Slot]" = OrderedDict()
         self.ready: deque[int] = deque()
         self.alive: set[int] = set()
@@ -211,8 +212,12 @@ class ServerCore:
         return h[0] if h else None
 
     # -- views -------------------------------------------------------------------------------
-    def on_features(self, payload: Any, key_device: int | None = None, t_recv: float | None = None) -> None:
-        """Validate one ``features`` envelope and file it; raises WireError on refusal."""
+    def on_features(self, payload: Any, key_device: int | None = None, t_recv: float | None = None) -> bool:
+        """Validate one ``features`` envelope and file it; raises WireError on refusal.
+
+        True when this view completed its frame: the frame waits in ``ready`` for
+        :meth:`take_ready` (the caller decodes it on its own thread, at once) or :meth:`collect`.
+        No other thread is woken: a wake-up per frame cost more CPU than the whole decode."""
         t_recv = time.time() if t_recv is None else t_recv
         m = self._wire.decode(payload)
         k, frame, version, z = m.device, m.frame, m.version, m.z
@@ -234,7 +239,7 @@ class ServerCore:
                 raise WireError("no_clock", "no frame clock yet (no --fps/--t0, no majority of device statuses)")
             if self._is_late(frame):
                 self.counters["late_views"] += 1
-                return
+                return False
             s = self.open.get(frame)
             if s is None:
                 s = self._open_slot(frame, t_recv)
@@ -245,7 +250,8 @@ class ServerCore:
                 self.counters["snr_outliers"] += 1
             if self._complete(s):
                 self.ready.append(frame)
-                self._cond.notify()
+                return True
+        return False
 
     def _is_late(self, frame: int) -> bool:
         """The frame was decoded, or lies below every frame the server still remembers."""
@@ -289,7 +295,8 @@ class ServerCore:
         return None
 
     def collect(self, timeout: float = 0.05, now: float | None = None) -> list[Slot]:
-        """Wait up to ``timeout`` for frames to decode; return them (complete or expired)."""
+        """Wait up to ``timeout`` (or the next deadline) for frames to decode; return them: the
+        ready ones and those whose deadline passed (incomplete)."""
         with self._cond:
             if not self.ready:
                 nd = None
@@ -300,33 +307,46 @@ class ServerCore:
                 if wait > 0:
                     self._cond.wait(wait)
             now = time.time() if now is None else now
-            out_frames = []
-            seen = set()
-            while self.ready:
-                f = self.ready.popleft()
-                if f in self.open and f not in seen:
-                    seen.add(f)
-                    out_frames.append(f)
+            frames = self._pop_ready()
+            seen = set(frames)
             for f, s in self.open.items():  # insertion order ~ arrival order
-                if s.t_first + self.deadline_s <= now:
-                    if f not in seen:
-                        seen.add(f)
-                        out_frames.append(f)
-                else:
+                if s.t_first + self.deadline_s > now:
                     break
-            slots = [self.open.pop(f) for f in out_frames]
-            for s in slots:
-                self._done[s.frame] = None
-                heapq.heappush(self._done_heap, s.frame)
-            while len(self._done) > self._done_cap:
-                f_old, _ = self._done.popitem(last=False)
-                self._forgotten = f_old if self._forgotten is None else max(self._forgotten, f_old)
-            if len(self._done_heap) > 2 * self._done_cap:  # drop the stale entries of evicted frames
-                self._done_heap = list(self._done)
-                heapq.heapify(self._done_heap)
+                if f not in seen:
+                    seen.add(f)
+                    frames.append(f)
+            return self._take(frames)
+
+    def take_ready(self) -> list[Slot]:
+        """The frames that are complete now (no waiting)."""
+        with self._cond:
+            return self._take(self._pop_ready())
+
+    def _pop_ready(self) -> list[int]:
+        frames, seen = [], set()
+        while self.ready:
+            f = self.ready.popleft()
+            if f in self.open and f not in seen:
+                seen.add(f)
+                frames.append(f)
+        return frames
+
+    def _take(self, frames: list[int]) -> list[Slot]:
+        """Close ``frames`` (under the lock): out of ``open``, into the bounded done set."""
+        slots = [self.open.pop(f) for f in frames]
+        for s in slots:
+            self._done[s.frame] = None
+            heapq.heappush(self._done_heap, s.frame)
+        while len(self._done) > self._done_cap:
+            f_old, _ = self._done.popitem(last=False)
+            self._forgotten = f_old if self._forgotten is None else max(self._forgotten, f_old)
+        if len(self._done_heap) > 2 * self._done_cap:  # drop the stale entries of evicted frames
+            self._done_heap = list(self._done)
+            heapq.heapify(self._done_heap)
+        if slots:
             oldest_open = min(self.open) if self.open else None
-        if oldest_open is not None or slots:
-            self.vm.prune(oldest_open if oldest_open is not None else (max(s.frame for s in slots) + 1))
+            self.vm.prune(min(oldest_open, min(s.frame for s in slots)) if oldest_open is not None
+                          else max(s.frame for s in slots) + 1)
         return slots
 
     def _decoder(self, version: int):
@@ -341,45 +361,54 @@ class ServerCore:
         return d
 
     def decode(self, slots: list[Slot], now: float | None = None) -> list[dict[str, Any]]:
-        """Decode frames (each with the decoder of its own version); prediction dicts."""
+        """Decode frames (each with the decoder of its own version, one matrix product per
+        version for all of them); prediction dicts in frame order. Thread-safe."""
         if not slots:
             return []
-        by_version: dict[int, list[Slot]] = {}
-        for s in slots:
-            by_version.setdefault(self.vm.version_for(s.frame), []).append(s)
+        with self._decode_lock:
+            by_version: dict[int, list[Slot]] = {}
+            for s in slots:
+                by_version.setdefault(self.vm.version_for(s.frame), []).append(s)
+            out = []
+            for v, group in by_version.items():
+                out += self._decode_group(v, group, now)
+            out.sort(key=lambda r: r["frame"])
+            return out
+
+    def _decode_group(self, v: int, group: list[Slot], now: float | None) -> list[dict[str, Any]]:
+        dec = self._decoder(v)
+        if dec is None:  # cannot happen while prune keeps open frames' versions; count, do not guess
+            self.rejects.inc("no_decoder", len(group))
+            log.error("no decoder for version %d (%d frames)", v, len(group))
+            return []
+        w1, b1, w2, b2 = dec
+        z = group[0].z.reshape(1, -1) if len(group) == 1 else np.stack([s.z for s in group]).reshape(len(group), -1)
+        mism = [bool((s.mixed or s.v0 != v) and self._zero_other_versions(s, z[i].reshape(self.K, -1), v))
+                for i, s in enumerate(group)]
+        h = z @ w1
+        h += b1
+        np.maximum(h, 0.0, out=h)
+        logits = h @ w2
+        logits += b2
+        logits -= logits.max(1, keepdims=True)
+        p = np.exp(logits, out=logits)
+        p /= p.sum(1, keepdims=True)
+        t_dec = time.time() if now is None else now
         out = []
-        for v, group in by_version.items():
-            dec = self._decoder(v)
-            if dec is None:  # cannot happen while prune keeps open frames' versions; count, do not guess
-                self.rejects.inc("no_decoder", len(group))
-                log.error("no decoder for version %d (%d frames)", v, len(group))
-                continue
-            w1, b1, w2, b2 = dec
-            z = np.stack([s.z for s in group])  # [B, K, a_out]
-            mism = np.zeros(len(group), bool)
-            for i, s in enumerate(group):
-                if s.mixed or (s.v0 is not None and s.v0 != v):
-                    mism[i] = self._zero_other_versions(s, z[i], v)
-            h = np.maximum(z.reshape(len(group), -1) @ w1 + b1, 0.0)
-            logits = h @ w2 + b2
-            logits -= logits.max(1, keepdims=True)
-            p = np.exp(logits)
-            p /= p.sum(1, keepdims=True)
-            t_dec = time.time() if now is None else now
-            for i, s in enumerate(group):
-                missing = [] if s.mask == self._all else [k for k in range(self.K) if not s.mask >> k & 1]
-                complete = not missing
-                out.append({"frame": s.frame, "version": v, "pred": int(p[i].argmax()),
-                            "probs": p[i].astype(np.float32), "complete": complete, "missing": missing,
-                            "latency_ms": (t_dec - s.t_capture) * 1000.0 if math.isfinite(s.t_capture) else 0.0,
-                            "t_decision": t_dec, "label": s.label, "transport_ms": s.transport * 1000.0,
-                            "mismatched": bool(mism[i])})
-                self.counters["decoded"] += 1
-                self.counters["incomplete"] += int(not complete)
-                self.counters["mismatched"] += int(mism[i])
-                self.last_decoded = s.frame if self.last_decoded is None else max(self.last_decoded, s.frame)
-            self.vm.advance(max(s.frame for s in group))
-        out.sort(key=lambda r: r["frame"])
+        for i, s in enumerate(group):
+            missing = [] if s.mask == self._all else [k for k in range(self.K) if not s.mask >> k & 1]
+            out.append({"frame": s.frame, "version": v, "pred": int(p[i].argmax()), "probs": p[i],
+                        "complete": not missing, "missing": missing,
+                        "latency_ms": (t_dec - s.t_capture) * 1000.0 if math.isfinite(s.t_capture) else 0.0,
+                        "t_decision": t_dec, "label": s.label, "transport_ms": s.transport * 1000.0,
+                        "mismatched": mism[i]})
+        c = self.counters
+        c["decoded"] += len(group)
+        c["incomplete"] += sum(1 for r in out if not r["complete"])
+        c["mismatched"] += sum(mism)
+        top = max(s.frame for s in group)
+        self.last_decoded = top if self.last_decoded is None else max(self.last_decoded, top)
+        self.vm.advance(top)
         return out
 
     def _zero_other_versions(self, s: Slot, z: np.ndarray, v: int) -> bool:

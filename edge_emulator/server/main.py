@@ -13,6 +13,7 @@ strict majority of the devices announce the same clock, and after that only fram
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,11 +84,6 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
 
         feature_keys = {ks.features(k): k for k in range(system.cfg.num_devices)}  # no key parsing per view
 
-        def on_features(sample) -> None:
-            key = str(sample.key_expr)
-            k = feature_keys.get(key)
-            core.on_features(sample.payload, device_index(key) if k is None else k)
-
         def on_bundle(sample) -> None:
             if core.vm.on_bundle(sample.payload) is not None:
                 rt.request_status()  # the acknowledgement the adapter waits for
@@ -105,6 +101,24 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
             if role == "device" and pid.isdigit():
                 core.set_alive(int(pid), up)
 
+        pred_encoder = PredictionEncoder()
+        active, lock = [core.vm.active], threading.Lock()
+
+        def publish(preds) -> None:  # from the views' threads and the main loop
+            for p in preds:
+                pub_pred.put(pred_encoder.encode(p))
+            with lock:
+                published["predictions"] += len(preds)
+                switched, active[0] = core.vm.active != active[0], core.vm.active
+            if switched:
+                rt.request_status()  # the switch, confirmed at once
+
+        def on_features(sample) -> None:
+            key = str(sample.key_expr)
+            k = feature_keys.get(key)
+            if core.on_features(sample.payload, device_index(key) if k is None else k):
+                publish(core.decode(core.take_ready()))  # on this thread, at once: no hand-off
+
         subs = [session.declare_subscriber(ks.features_all(), safe_callback(on_features, rt.rejects, name="features")),
                 session.declare_subscriber(ks.rollout_server_all(), safe_callback(on_bundle, rt.rejects, name="bundle")),
                 session.declare_subscriber(ks.rollout_commit(), safe_callback(on_commit, rt.rejects, name="commit")),
@@ -118,19 +132,8 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
                                period_s=o.poll_s, on_staged=rt.request_status).start()
         rt.declare_alive()
         last_snr = 0.0
-
-        pred_encoder = PredictionEncoder()
-
-        def publish(preds) -> None:
-            for p in preds:
-                pub_pred.put(pred_encoder.encode(p))
-            published["predictions"] += len(preds)
-
-        while not rt.stop.is_set():
-            before = core.vm.active
+        while not rt.stop.is_set():  # frames past their deadline (incomplete) and the SNR estimates
             publish(core.decode(core.collect(timeout=0.05)))
-            if core.vm.active != before:
-                rt.request_status()  # the switch, confirmed at once
             now = time.time()
             if now - last_snr >= o.snr_period:
                 last_snr = now
