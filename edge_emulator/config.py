@@ -14,6 +14,10 @@ from typing import Any, Sequence
 
 BACKBONES = ("resnet18", "resnet34", "resnet50", "mobilenet_v2")
 CHANNELS = ("analog", "digital")
+#: complete target samples the adaptation service collects before it adapts (`adapter`, `up`)
+DEFAULT_ADAPT_AFTER = 80
+#: the SNR (dB) a source model is trained at unless told (`train`, `adapt`, `up`, the experiments)
+DEFAULT_SNR_SOURCE = 5.0
 
 
 class ConfigError(ValueError):

@@ -10,7 +10,8 @@ from typing import Any
 import torch
 
 from .checkpoint import load_checkpoint
-from .config import SystemConfig, parse_snr, write_json
+from .config import ConfigError, SystemConfig, parse_snr, write_json
+from .data import DatasetError
 from .metrics import confusion_matrix, plot_confusion
 from .models.system import make_channel
 from .pipeline import Extractor, check_domain, configure_torch, domain_features, domain_views, open_dataset
@@ -19,14 +20,11 @@ from .training.loop import predict
 log = logging.getLogger(__name__)
 
 
-def fading_link(cfg: SystemConfig, fading: str = "none", rician_k: float = 0.0, coherence: int = 1,
-                csi: str = "perfect", pilots: int = 4, shadowing_db: float = 0.0):
-    """The stateless fading block of ``cfg``'s link kind, or None for the plain AWGN link."""
-    from .channels import FadingAnalogLink, FadingDigitalLink, FadingModel
-    from .channels.fading import _check_csi
+def fading_link(cfg: SystemConfig, model, csi: str = "perfect", pilots: int = 4):
+    """The stateless fading block of ``cfg``'s link kind for ``model`` (a FadingModel), or None for the
+    plain AWGN link."""
+    from .channels import FadingAnalogLink, FadingDigitalLink
 
-    model = FadingModel(fading, k_factor=float(rician_k), coherence=int(coherence), shadowing_db=float(shadowing_db))
-    _check_csi(csi, pilots)
     if model.is_awgn and csi == "perfect":
         return None
     if cfg.channel == "analog":
@@ -77,12 +75,20 @@ def run_eval(*, checkpoint: Path, data: str | None, domain: str, snr: str | None
     the plain AWGN link (and its global-RNG noise, as before). ``snr_schedule`` (channels/schedule.py,
     ``interp`` step or linear): frame i is sent at t = i / ``fps`` s at the schedule's SNRs, with the
     checkpoint's (or ``snr``'s) SNRs as the base; the result adds the accuracy of each SNR segment."""
+    from .channels import FadingModel
+    from .channels.fading import _check_csi
+
+    # every option is checked before any work
+    model = FadingModel(fading, k_factor=float(rician_k), coherence=int(coherence), shadowing_db=float(shadowing_db))
+    _check_csi(csi, pilots)
+    if not fps > 0:
+        raise ConfigError(f"--fps must be > 0, got {fps}")
     configure_torch()
     system, meta = load_checkpoint(checkpoint, with_extractor=True)
     folder = open_dataset(data)
     check_domain(folder, domain)
     if folder.classes != system.cfg.classes:
-        raise ValueError(f"dataset classes {folder.classes} differ from the checkpoint's {system.cfg.classes}")
+        raise DatasetError(f"dataset classes {folder.classes} differ from the checkpoint's {system.cfg.classes}")
     cfg = system.cfg
     if channel is not None or bits is not None:
         if channel == "digital" and cfg.channel == "analog":
@@ -95,14 +101,12 @@ def run_eval(*, checkpoint: Path, data: str | None, domain: str, snr: str | None
     if snr is not None:
         system.set_snr(parse_snr(snr, cfg.num_devices))
         cfg.snr_db = parse_snr(snr, cfg.num_devices)
-    link = fading_link(cfg, fading, rician_k, coherence, csi, pilots, shadowing_db)
+    link = fading_link(cfg, model, csi, pilots)
     schedule = None
     if snr_schedule is not None:
         from .channels import FadingAnalogLink, FadingDigitalLink, FadingModel, SnrSchedule
 
         schedule = SnrSchedule.parse(snr_schedule, cfg.snr_db, cfg.num_devices, interp=interp)
-        if not fps > 0:
-            raise ValueError(f"--fps must be > 0, got {fps}")
         if link is None:  # per-frame SNRs need the stateless block; without fading it is the AWGN link
             link = (FadingAnalogLink(FadingModel("none")) if cfg.channel == "analog" else
                     FadingDigitalLink(FadingModel("none"), bits=cfg.bits, modulation=cfg.modulation,

@@ -177,7 +177,7 @@ def test_adapt_cli_writes_checkpoint_and_metrics(builtin_small, tmp_path):
     out = tmp_path / "run"
     r = runner.invoke(app, ["adapt", "--method", "dasein", "--data", str(builtin_small), "--source", "render",
                             "--target", "webcam", "--out", str(out), "--backbone", "resnet18", "--weights", "none",
-                            "--epochs", "2", "--finetune-epochs", "1", "--seeds", "2", "--snr-target", "-10",
+                            "--adapt-epochs", "2", "--finetune-epochs", "1", "--seeds", "2", "--snr-target", "-10",
                             "--cr", "0.25", "--select", "auto", "--grid", "lambda_uda=0,0.5", "--batch-size", "8",
                             "--lambda2", "0.4", "--eval-draws", "2"], catch_exceptions=False)
     assert r.exit_code == 0, r.output
@@ -200,7 +200,7 @@ def test_adapt_cli_preset_paper(builtin_small, tmp_path):
     out = tmp_path / "p"
     r = runner.invoke(app, ["adapt", "--method", "dasein-s1", "--preset", "paper", "--select", "none",
                             "--data", str(builtin_small), "--source", "render", "--target", "webcam", "--out", str(out),
-                            "--backbone", "resnet18", "--weights", "none", "--epochs", "1"], catch_exceptions=False)
+                            "--backbone", "resnet18", "--weights", "none", "--adapt-epochs", "1"], catch_exceptions=False)
     assert r.exit_code == 0, r.output
     m = json.loads((out / "metrics.json").read_text())
     assert m["select"] is None and m["settings"]["lambda_uda"] == 0.1 and m["settings"]["batch_size"] == 16
@@ -208,7 +208,7 @@ def test_adapt_cli_preset_paper(builtin_small, tmp_path):
 
 
 @pytest.mark.parametrize("args,needle", [
-    (["--method", "nope"], "unknown method"),
+    (["--method", "nope"], "is not one of"),
     (["--snr-target", "abc"], "SNR"),
     (["--target", "mars"], "unknown domain"),
     (["--cr", "1.5"], "CR"),
@@ -222,7 +222,7 @@ def test_adapt_cli_preset_paper(builtin_small, tmp_path):
 ])
 def test_adapt_cli_bad_input_is_one_line_exit_2(builtin_small, tmp_path, args, needle):
     base = {"--method": "dasein", "--data": str(builtin_small), "--source": "render", "--target": "webcam",
-            "--out": str(tmp_path / "x"), "--backbone": "resnet18", "--weights": "none", "--epochs": "1"}
+            "--out": str(tmp_path / "x"), "--backbone": "resnet18", "--weights": "none", "--adapt-epochs": "1"}
     for i in range(0, len(args), 2):
         base[args[i]] = args[i + 1]
     argv = ["adapt"] + [t for kv in base.items() for t in kv]

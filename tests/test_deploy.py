@@ -693,7 +693,7 @@ def test_emulator_processes_over_mtls_with_access_control(certs, builtin_small, 
                                                 "--stats", str(tmp_path / "server.json")])
         spawn("adapter", tls4 / "adapter.json5", ["adapter", "--checkpoint", str(ckpt), "--connect", ep,
                                                   "--state-dir", str(tmp_path / "state"), "--data", str(builtin_small),
-                                                  "--adapt-after", "12", "--epochs", "2", "--finetune-epochs", "1",
+                                                  "--adapt-after", "12", "--adapt-epochs", "2", "--finetune-epochs", "1",
                                                   "--stats", str(tmp_path / "adapter.json"), "-v"])
         for k in range(K):
             spawn(f"device-{k}", tls4 / f"device-{k}.json5",

@@ -67,7 +67,7 @@ def test_up_end_to_end(ckpt, builtin_small, tmp_path):
     out = tmp_path / "up"
     lines: list[str] = []
     r = run_up(UpOptions(devices=4, checkpoint=ckpt, data=str(builtin_small), target="render", fps=4.0,
-                         duration=150.0, adapt_after=30, after_redeploy=12.0, snr=TARGET_SNR,
+                         duration=150.0, adapt_after=30, after_redeploy=12.0, link_snr=TARGET_SNR,
                          adapt_epochs=20, finetune_epochs=10, out=out, live=False, startup_timeout=240),
                say=lines.append)
     assert Path(r["report_path"]).is_file()
@@ -140,7 +140,7 @@ class Emu:
         else:
             k = name.split("-")[1]
             args = ["device", "--checkpoint", str(self.ckpt), "--index", k, "--fps", str(self.fps),
-                    "--t0", str(self.t0), "--snr", "0", "--data", self.data, "--domain", "clutter", *stats,
+                    "--t0", str(self.t0), "--link-snr", "0", "--data", self.data, "--domain", "clutter", *stats,
                     *self.common()]
         c = Child(name, args, log, self.env).start()
         self.procs[name] = c

@@ -23,7 +23,7 @@ def _one_thread(monkeypatch):
     n = torch.get_num_threads()
     yield
     torch.set_num_threads(n)
-COMMON = ["--backbone", "resnet18", "--weights", "none", "--epochs", "2"]
+COMMON = ["--backbone", "resnet18", "--weights", "none", "--adapt-epochs", "2"]
 
 
 def test_tsne_keeps_clusters_apart():
@@ -87,7 +87,7 @@ def test_bits_sweep_on_a_slice(builtin_small, tmp_path):
     out = tmp_path / "bits"
     r = runner.invoke(app, ["experiment", "bits-sweep", "--data", str(builtin_small), "--out", str(out),
                             "--tasks", "render->webcam", "--bits", "1,3", "--snrs", "-10,5", "--cr", "0.25",
-                            "--finetune-epochs", "1", "--backbone", "resnet18", "--weights", "none", "--epochs", "1"],
+                            "--finetune-epochs", "1", "--backbone", "resnet18", "--weights", "none", "--adapt-epochs", "1"],
                        catch_exceptions=False)
     assert r.exit_code == 0, r.output
     s = json.loads((out / "bits-sweep.json").read_text())
@@ -96,7 +96,7 @@ def test_bits_sweep_on_a_slice(builtin_small, tmp_path):
 
 @pytest.mark.parametrize("argv,needle", [
     (["table", "--tasks", "render->mars"], "unknown domain"),
-    (["table", "--channels", "smoke"], "unknown channel"),
+    (["table", "--channels", "smoke"], "--channels takes analog, digital or both"),
     (["snr-sweep", "--snrs", "x,y"], "--snrs"),
     (["bits-sweep", "--bits", "1.5"], "--bits"),
     (["cr-sweep", "--crs", "0,2"], "CR"),

@@ -317,7 +317,7 @@ def test_eval_over_a_fading_link(tiny_checkpoint, builtin_small, tmp_path, extra
     from edge_emulator.cli import app
 
     args = ["eval", "--checkpoint", str(tiny_checkpoint), "--data", str(builtin_small), "--domain", "render",
-            "--max-per-class", "1", "--out", str(tmp_path), "--snr", "0", *extra]
+            "--max-per-class", "1", "--out", str(tmp_path), "--link-snr", "0", *extra]
     r = CliRunner().invoke(app, args, catch_exceptions=False)
     assert r.exit_code == 0, r.output
     res = json.loads((tmp_path / "eval-render.json").read_text())
@@ -331,7 +331,7 @@ def test_eval_fading_errors_are_one_line(tiny_checkpoint, builtin_small):
     from edge_emulator.cli import app
 
     base = ["eval", "--checkpoint", str(tiny_checkpoint), "--data", str(builtin_small), "--domain", "render"]
-    for extra, message in ((["--fading", "nakagami"], "unknown fading"), (["--csi", "genie"], "unknown CSI"),
+    for extra, message in ((["--fading", "nakagami"], "'nakagami' is not one of"), (["--csi", "genie"], "'genie' is not one of"),
                            (["--fading", "rayleigh", "--coherence", "0"], "coherence")):
         r = CliRunner().invoke(app, base + extra)
         assert r.exit_code == 2 and message in r.output and r.output.count("\n") == 1, r.output

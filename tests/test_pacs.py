@@ -12,7 +12,7 @@ from edge_emulator.cli import app
 def test_train_on_a_pacs_slice_with_imagenet_mobilenet(pacs, mobilenet_torch_home, tmp_path):
     out = tmp_path / "photo"
     r = CliRunner().invoke(app, ["train", "--data", str(pacs), "--source", "photo", "--backbone", "mobilenet_v2",
-                                 "--weights", "imagenet", "--max-per-class", "4", "--epochs", "10",
+                                 "--weights", "imagenet", "--max-per-class", "4", "--source-epochs", "10",
                                  "--batch-size", "8", "--out", str(out)])
     assert r.exit_code == 0, r.output
     m = json.loads((out / "metrics.json").read_text())

@@ -16,13 +16,13 @@ runner = CliRunner()
 
 
 def _train(args: list[str]):
-    return runner.invoke(app, ["train", *args], catch_exceptions=False)
+    return runner.invoke(app, ["train", "--weights", "none", *args], catch_exceptions=False)
 
 
 @pytest.fixture(scope="module")
 def trained(builtin_small, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("run") / "src"
-    r = _train(["--data", str(builtin_small), "--source", "render", "--backbone", "resnet18", "--epochs", "15",
+    r = _train(["--data", str(builtin_small), "--source", "render", "--backbone", "resnet18", "--source-epochs", "15",
                 "--batch-size", "8", "--cr", "0.25", "--out", str(out)])
     assert r.exit_code == 0, r.output
     return out
@@ -42,7 +42,7 @@ def test_train_writes_checkpoint_and_metrics(trained):
 
 def test_eval_reports_accuracy_and_confusion_png(trained, builtin_small, tmp_path):
     r = runner.invoke(app, ["eval", "--checkpoint", str(trained), "--data", str(builtin_small), "--domain", "render",
-                            "--snr", "-10", "--out", str(tmp_path)], catch_exceptions=False)
+                            "--link-snr", "-10", "--out", str(tmp_path)], catch_exceptions=False)
     assert r.exit_code == 0, r.output
     res = json.loads((tmp_path / "eval-render.json").read_text())
     assert res["snr_db"] == [-10.0] * 4 and res["n"] == 48
@@ -57,7 +57,7 @@ def test_eval_on_the_digital_link(trained, builtin_small, tmp_path):
 
 
 def test_second_run_uses_the_feature_cache(trained, builtin_small, tmp_path):
-    r = _train(["--data", str(builtin_small), "--source", "render", "--backbone", "resnet18", "--epochs", "1",
+    r = _train(["--data", str(builtin_small), "--source", "render", "--backbone", "resnet18", "--source-epochs", "1",
                 "--out", str(tmp_path / "again")])
     assert r.exit_code == 0, r.output
     m = json.loads((tmp_path / "again" / "metrics.json").read_text())
@@ -65,7 +65,7 @@ def test_second_run_uses_the_feature_cache(trained, builtin_small, tmp_path):
 
 
 def test_digital_training_runs(builtin_small, tmp_path):
-    r = _train(["--data", str(builtin_small), "--source", "clutter", "--backbone", "resnet18", "--epochs", "2",
+    r = _train(["--data", str(builtin_small), "--source", "clutter", "--backbone", "resnet18", "--source-epochs", "2",
                 "--channel", "digital", "--bits", "2", "--out", str(tmp_path / "dig")])
     assert r.exit_code == 0, r.output
     cfg = json.loads((tmp_path / "dig" / "config.json").read_text())
@@ -73,7 +73,7 @@ def test_digital_training_runs(builtin_small, tmp_path):
 
 
 def test_finetune_backbone_end_to_end_on_a_tiny_slice(builtin_small, tmp_path):
-    r = _train(["--data", str(builtin_small), "--source", "render", "--backbone", "resnet18", "--epochs", "1",
+    r = _train(["--data", str(builtin_small), "--source", "render", "--backbone", "resnet18", "--source-epochs", "1",
                 "--batch-size", "4", "--max-per-class", "2", "--finetune-backbone", "--out", str(tmp_path / "ft")])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "ft" / "extractor.safetensors").is_file()
@@ -85,12 +85,12 @@ def test_finetune_backbone_end_to_end_on_a_tiny_slice(builtin_small, tmp_path):
 BAD = [
     (["train", "--data", "/nonexistent/dir"], "does not exist"),
     (["train", "--source", "mars"], "unknown domain"),
-    (["train", "--backbone", "vgg11"], "unknown backbone"),
+    (["train", "--backbone", "vgg11"], "'vgg11' is not one of"),
     (["train", "--cr", "0"], "CR must be in (0, 1]"),
     (["train", "--cr", "1.5"], "CR must be in (0, 1]"),
     (["train", "--channel", "digital", "--bits", "0"], "must be >= 1"),
-    (["train", "--snr", "1,2"], "SNR"),
-    (["train", "--snr", "loud"], "SNR"),
+    (["train", "--snr-source", "1,2"], "SNR"),
+    (["train", "--snr-source", "loud"], "SNR"),
     (["train", "--weights", "/nonexistent.pth"], "not found"),
     (["eval", "--checkpoint", "/nonexistent", "--domain", "render"], "no checkpoint"),
 ]

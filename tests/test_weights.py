@@ -145,23 +145,19 @@ def test_a_checkpoints_variant_is_the_only_one_tried():
     assert str(ex.imagenet_variants("resnet50")[0]) == str(torchvision.models.ResNet50_Weights.DEFAULT)
 
 
-def test_up_auto_warns_and_falls_back_to_random_features(clean_torch_home, monkeypatch):
-    from edge_emulator.emulator.up import UpOptions, resolve_backbone
-
+def test_auto_warns_and_falls_back_to_random_features(clean_torch_home, monkeypatch):
     monkeypatch.setattr(type(PACKAGED), "locate", lambda self: None)
     said: list[str] = []
-    assert resolve_backbone(UpOptions(weights="auto"), said.append) == ("resnet18", "none")
-    assert len(said) == 1 and "random-init" in said[0] and "will NOT show adaptation" in said[0]
+    assert ex.resolve_weights("mobilenet_v2", "auto", said.append) == "none"
+    assert len(said) == 1 and "random-init mobilenet_v2" in said[0] and "will NOT show adaptation" in said[0]
     assert PACKAGED.requirement in said[0]
     with pytest.raises(WeightsError):
-        resolve_backbone(UpOptions(weights="imagenet"), said.append)
+        ex.resolve_weights("mobilenet_v2", "imagenet", said.append)
 
 
-def test_up_auto_picks_the_wheel(clean_torch_home, wheel_file):
-    from edge_emulator.emulator.up import UpOptions, resolve_backbone
-
+def test_auto_picks_the_wheel(clean_torch_home, wheel_file):
     said: list[str] = []
-    assert resolve_backbone(UpOptions(weights="auto"), said.append) == ("mobilenet_v2", "imagenet")
+    assert ex.resolve_weights("mobilenet_v2", "auto", said.append) == "imagenet"
     assert "IMAGENET1K_V1" in said[0] and PACKAGED.distribution in said[0]
 
 

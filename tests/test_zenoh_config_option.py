@@ -39,8 +39,10 @@ def test_router_starts_with_an_extra_config(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "edge_emulator.cli", "router", "--listen", f"tcp/127.0.0.1:{port}",
                           "--zenoh-config", str(f)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        line = p.stdout.readline()
-        assert "router listening" in line, line
+        lines = []  # stderr is no terminal: the INFO log comes too
+        while not any(ln.startswith("router listening on") for ln in lines) and len(lines) < 20:
+            lines.append(p.stdout.readline())
+        assert lines[-1].startswith("router listening on"), lines
     finally:
         p.terminate()
         p.wait(timeout=30)

@@ -53,6 +53,7 @@ import numpy as np
 import torch
 
 from ..cache import FeatureSet
+from ..config import DEFAULT_ADAPT_AFTER
 from ..emulator.clock import ClockVote, FrameWindow
 from ..emulator.common import FrameClock, commit_signature, fsync_dir, write_json_atomic
 from ..emulator.versioning import base_digest
@@ -89,7 +90,7 @@ def _write_bytes_atomic(path: Path, data: bytes) -> None:
 
 class AdapterCore:
     def __init__(self, system: EdgeInferenceSystem, source: FeatureSet, state_dir: Path, *, key: bytes, rejects,
-                 adapt_after: int = 200, snr_target: list[float] | None = None, adapt_kw: dict | None = None,
+                 adapt_after: int = DEFAULT_ADAPT_AFTER, snr_target: list[float] | None = None, adapt_kw: dict | None = None,
                  fsync: bool = True, clock: FrameClock | None = None, frame_window_s: float = 30.0,
                  max_samples: int | None = None, max_incomplete: int = 1024,
                  incomplete_max_age_s: float = 120.0, system_id: str = "default",

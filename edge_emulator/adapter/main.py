@@ -29,6 +29,7 @@ from typing import Any
 
 import zenoh
 
+from ..config import DEFAULT_ADAPT_AFTER
 from ..transport import KeySpace, ZenohConfig, device_index, encode, load_key, publish_bundle, safe_callback
 from ..emulator.common import FrameClock, ProcessRuntime, limit_threads, rollout_all, status_all, status_key_party
 from ..emulator.net import AliveTracker, block_publisher
@@ -45,11 +46,11 @@ class AdapterOptions:
     id: str = "0"
     key: str | None = None
     key_file: Path | None = None  # the signing key's file (0600), or the systemd credential edge-emu-key
-    adapt_after: int = 200
+    adapt_after: int = DEFAULT_ADAPT_AFTER
     snr_target: list[float] | None = None
-    epochs: int = 30
-    finetune_epochs: int = 10
-    batch_size: int = 16
+    epochs: int | None = None  # DASEIN step 1, step 2, batch size (None: the preset's)
+    finetune_epochs: int | None = None
+    batch_size: int | None = None
     seed: int = 0
     margin_s: float = 0.5
     ack_timeout_s: float = 60.0

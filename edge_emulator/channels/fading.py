@@ -74,6 +74,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
+from ..config import ConfigError
 from .awgn import SNR, _PerDeviceNoise
 from .digital import Z_MAX, Z_MIN, check_link_args, surrogate_link
 from .modem import Demapper, Mapper, bits_to_index, index_to_bits
@@ -103,16 +104,16 @@ class FadingModel:
 
     def __post_init__(self) -> None:
         if self.kind not in FADING_KINDS:
-            raise ValueError(f"unknown fading {self.kind!r}: use one of {', '.join(FADING_KINDS)}")
+            raise ConfigError(f"unknown fading {self.kind!r}: use one of {', '.join(FADING_KINDS)}")
         if not (math.isfinite(self.k_factor) and self.k_factor >= 0):
-            raise ValueError(f"the Rician K-factor must be a finite number >= 0 (linear), got {self.k_factor}")
+            raise ConfigError(f"the Rician K-factor must be a finite number >= 0 (linear), got {self.k_factor}")
         if int(self.coherence) != self.coherence or self.coherence < 1:
-            raise ValueError(f"coherence must be a whole number of frames >= 1, got {self.coherence}")
+            raise ConfigError(f"coherence must be a whole number of frames >= 1, got {self.coherence}")
         if not (math.isfinite(self.shadowing_db) and self.shadowing_db >= 0):
-            raise ValueError(f"shadowing sigma must be >= 0 dB, got {self.shadowing_db}")
+            raise ConfigError(f"shadowing sigma must be >= 0 dB, got {self.shadowing_db}")
         sc = self.shadowing_coherence
         if sc is not None and (int(sc) != sc or sc < 1):
-            raise ValueError(f"shadowing coherence must be a whole number of frames >= 1, got {sc}")
+            raise ConfigError(f"shadowing coherence must be a whole number of frames >= 1, got {sc}")
 
     @property
     def is_awgn(self) -> bool:
@@ -125,9 +126,9 @@ class FadingModel:
 
 def _check_csi(csi: str, pilots: int) -> None:
     if csi not in CSI_MODES:
-        raise ValueError(f"unknown CSI mode {csi!r}: use one of {', '.join(CSI_MODES)}")
+        raise ConfigError(f"unknown CSI mode {csi!r}: use one of {', '.join(CSI_MODES)}")
     if int(pilots) != pilots or pilots < 1:
-        raise ValueError(f"pilots must be a whole number >= 1, got {pilots}")
+        raise ConfigError(f"pilots must be a whole number >= 1, got {pilots}")
 
 
 def _complex_dtype(real: torch.dtype) -> torch.dtype:

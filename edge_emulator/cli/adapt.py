@@ -9,12 +9,9 @@ from typing import Any, Optional
 import numpy as np
 import typer
 
-from ._app import app, console, friendly, print_table, setup_logging
-from .options import (BatchSizeOpt, EpochsOpt, EpsilonOpt, EvalDrawsOpt, FinetuneEpochsOpt, GridOpt, KDOpt,
-                      Lambda1Opt, Lambda2Opt, LambdaUdaOpt, LrOpt, PresetOpt, SelectOpt, StepsOpt, ValFractionOpt,
-                      adapt_settings, resolve_select)
-
-DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image> (e.g. a PACS download); default: the built-in dataset"
+from ._app import app, console, friendly, note, print_table, setup_logging
+from .options import (DEFAULT_SNR_SOURCE, Adaptation, BitsOpt, Channel, ChannelOpt, CrOpt, Features, GridOpt, KDOpt,
+                      Method, SelectOpt, SnrSourceOpt, SnrTargetOpt, VerboseOpt, resolve_select, takes)
 
 
 def _load(data, source, target, *, backbone, weights, seed, cr, channel, bits, snr_s, num_devices, finetune,
@@ -62,83 +59,61 @@ def _metrics(job, result, rows, *, source, target, data_root, weights_id, second
 
 @app.command()
 @friendly
+@takes(feat=Features, ad=Adaptation)
 def adapt(
-    method: str = typer.Option("dasein", "--method", help="test-d, dann, sc-da, dasein-s1 or dasein"),
-    data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP),
+    feat: Features,
+    ad: Adaptation,
+    method: Method = typer.Option(Method.dasein, "--method", help="The adaptation method"),
     source: str = typer.Option(..., "--source", help="Labeled source domain"),
     target: str = typer.Option(..., "--target", help="Unlabeled target domain (labels only for reporting)"),
     out: Path = typer.Option(Path("runs/adapt"), "--out", help="Checkpoint + metrics.json directory"),
-    snr_source: str = typer.Option("5", "--snr-source", help="Source link SNR (dB): one value or one per device"),
-    snr_target: Optional[str] = typer.Option(None, "--snr-target", help="Target link SNR (dB), one or per device; default: the source SNR"),
-    channel: str = typer.Option("analog", "--channel", help="analog (AWGN) or digital (q_b-bit ADC + QPSK)"),
-    bits: int = typer.Option(2, "--bits", "--qb", help="q_b of the digital link"),
-    cr: float = typer.Option(0.1, "--cr", help="Compression rate a_out / a_in, in (0, 1]"),
-    preset: PresetOpt = None,
+    snr_source: SnrSourceOpt = DEFAULT_SNR_SOURCE,
+    snr_target: SnrTargetOpt = None,
+    channel: ChannelOpt = Channel.analog,
+    bits: BitsOpt = 2,
+    cr: CrOpt = 0.1,
     select: SelectOpt = None,
     grid: GridOpt = None,
-    epochs: EpochsOpt = None,
-    finetune_epochs: FinetuneEpochsOpt = None,
-    lambda_uda: LambdaUdaOpt = None,
-    lambda1: Lambda1Opt = None,
-    lambda2: Lambda2Opt = None,
-    epsilon: EpsilonOpt = None,
-    batch_size: BatchSizeOpt = None,
-    steps_per_epoch: StepsOpt = None,
-    val_fraction: ValFractionOpt = None,
-    lr: LrOpt = None,
-    eval_draws: EvalDrawsOpt = None,
     kd_direction: KDOpt = None,
     seed: int = typer.Option(0, "--seed", help="First seed"),
     seeds: int = typer.Option(1, "--seeds", help="Number of seeds (mean and std reported)"),
-    backbone: str = typer.Option("mobilenet_v2", "--backbone", help="E_SRE: mobilenet_v2, resnet18/34/50"),
-    weights: str = typer.Option("imagenet", "--weights", help="imagenet | none | PATH"),
     finetune_backbone: bool = typer.Option(False, "--finetune-backbone", help="Train E_SRE end to end on images (GPU job)"),
-    max_per_class: Optional[int] = typer.Option(None, "--max-per-class", help="Use only the first N images of each class"),
-    cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Feature cache directory"),
-    device: str = typer.Option("cpu", "--torch-device", help="cpu or cuda"),
-    verbose: bool = typer.Option(False, "--verbose", "-v"),
+    verbose: VerboseOpt = False,
 ) -> None:
-    """Adapt to an unlabeled target domain; write a checkpoint and metrics.json (last epoch, never the best)."""
+    """Adapt to an unlabeled target domain (default: --snr-target = --snr-source); write a checkpoint and
+    metrics.json (last epoch, never the best)."""
     from ..adapt import AdaptJob, report, run_job
     from ..adapt.job import DEFAULT_GRID
     from ..adapt.select import parse_grid
     from ..checkpoint import save_checkpoint
-    from ..config import ConfigError, parse_snr, write_json
+    from ..config import ConfigError, SystemConfig, parse_snr, write_json
     from ..progress import progress_bar
 
     setup_logging(verbose)
     t0 = time.perf_counter()
-    if device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise ConfigError("--torch-device cuda requested but no CUDA device is available")
-    cfg = adapt_settings(preset, device=device, seed=seed, epochs=epochs, finetune_epochs=finetune_epochs,
-                         lambda_uda=lambda_uda, lambda1=lambda1, lambda2=lambda2, epsilon=epsilon,
-                         batch_size=batch_size, steps_per_epoch=steps_per_epoch, val_fraction=val_fraction,
-                         lr_head=lr, eval_draws=eval_draws, kd_direction=kd_direction,
-                         finetune_backbone=finetune_backbone or None)
-    validator = resolve_select(select) if method in ("dasein", "dasein-s1") else None
-    if select not in (None, "none") and method not in ("dasein", "dasein-s1"):
+    dasein = method in (Method.dasein, Method.dasein_s1)
+    cfg = ad.config(device=feat.compute, seed=seed, kd_direction=kd_direction,
+                    finetune_backbone=finetune_backbone or None)
+    validator = resolve_select(select) if dasein else None
+    if select not in (None, "none") and not dasein:
         raise ConfigError("--select chooses DASEIN's step-1 settings: use it with --method dasein or dasein-s1")
     g = parse_grid(grid if grid is not None else (DEFAULT_GRID if validator else None))
     if source == target:
         raise ConfigError(f"source and target are the same domain ({source!r})")
-    from ..config import SystemConfig
-
     # every option is checked before any work (the dataset and the features come after)
     AdaptJob(method, SystemConfig(num_classes=2, feature_dim=1, cr=cr, channel=channel, bits=bits), cfg,
              seeds=seeds, select=validator, grid=g).validate()
     k = 4
     snr_s = parse_snr(snr_source, k)
     snr_t = parse_snr(snr_target, k) if snr_target is not None else snr_s
-    folder, src, tgt, sys_cfg, ex = _load(data, source, target, backbone=backbone, weights=weights, seed=seed, cr=cr,
-                                          channel=channel, bits=bits, snr_s=snr_s, num_devices=k,
-                                          finetune=finetune_backbone, max_per_class=max_per_class,
-                                          cache_dir=cache_dir, device=device)
+    weights = feat.resolve(say=note)
+    folder, src, tgt, sys_cfg, ex = _load(feat.data, source, target, backbone=feat.backbone, weights=weights,
+                                          seed=seed, cr=cr, channel=channel, bits=bits, snr_s=snr_s, num_devices=k,
+                                          finetune=finetune_backbone, max_per_class=feat.max_per_class,
+                                          cache_dir=feat.cache_dir, device=feat.compute)
     job = AdaptJob(method, sys_cfg, cfg, seeds=seeds, snr_target=snr_t, select=validator, grid=g)
-    ctx = {"folder": folder, "source_domain": source, "target_domain": target, "max_per_class": max_per_class,
-           "cache_dir": cache_dir, "extractor": ex if not finetune_backbone else None, "out": out}
+    ctx = {"folder": folder, "source_domain": source, "target_domain": target, "max_per_class": feat.max_per_class,
+           "cache_dir": feat.cache_dir, "extractor": ex if not finetune_backbone else None, "out": out}
     if finetune_backbone:
         ctx["extractor"] = ex.module
     epochs_total = sum(set(g.get("epochs", [cfg.epochs]))) + (cfg.e_f(channel) if method == "dasein" else 0)
@@ -156,7 +131,7 @@ def adapt(
                  weights_id=ex.identity, seconds=time.perf_counter() - t0)
     save_checkpoint(out, result.system.cpu(), train_cfg=cfg, weights_identity=ex.identity, seed=seed,
                     extra={"method": method, "source": source, "target": target, "data": str(folder.root),
-                           "max_per_class": max_per_class})
+                           "max_per_class": feat.max_per_class})
     write_json(Path(out) / "metrics.json", m)
     _print(m, rows, method, source, target, channel, cr)
     console.print(f"wall time {m['wall_seconds']:.1f} s; checkpoint and metrics.json in {out}")

@@ -7,47 +7,47 @@ from typing import Optional
 
 import typer
 
-from ._app import app, console, friendly, print_table, setup_logging
-
-DATA_HELP = "Dataset folder DIR/<domain>/<class>/<image> (PACS, Office-31, VLCS, Office-Home); default: the built-in dataset"
+from ._app import app, console, friendly, note, print_table, setup_logging
+from .options import (CSI, DEFAULT_SNR_SOURCE, DEFAULT_SOURCE_EPOCHS, BitsOpt, CacheDirOpt, Channel, ChannelOpt, CrOpt, DataOpt, Fading,
+                      Features, Interp, KOpt, LinkSnrOpt, MaxPerClassOpt, Modulation, SeedOpt, SnrSourceOpt,
+                      SourceEpochsOpt, VerboseOpt, takes)
 
 
 @app.command()
 @friendly
+@takes(feat=Features)
 def train(
-    data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP),
+    feat: Features,
     source: Optional[str] = typer.Option(None, "--source", help="Labeled source domain (default: render / photo / the first)"),
     out: Path = typer.Option(Path("runs/source"), "--out", help="Checkpoint directory"),
-    backbone: str = typer.Option("resnet50", help="E_SRE: resnet50 (paper), resnet18, resnet34, mobilenet_v2"),
-    weights: str = typer.Option("none", help="imagenet | none | PATH to a state dict"),
-    cr: float = typer.Option(0.1, help="Compression rate a_out / a_in, in (0, 1]"),
-    snr: str = typer.Option("5", help="Link SNR in dB: one value, or one per device (comma-separated)"),
-    channel: str = typer.Option("analog", help="analog (AWGN) or digital (q_b-bit ADC + QPSK)"),
-    bits: int = typer.Option(2, "--bits", "--qb", help="q_b, quantiser bits of the digital link"),
-    modulation: str = typer.Option("qpsk", help="Digital modulation: qpsk, 16qam, 64qam, ..."),
-    devices: int = typer.Option(4, "--devices", help="K, number of devices / views"),
-    epochs: int = typer.Option(100, help="E"),
-    batch_size: int = typer.Option(16, help="Batch size"),
-    seed: int = typer.Option(0, help="Seed (splits, init, noise)"),
-    device: str = typer.Option("cpu", "--torch-device", help="cpu or cuda"),
+    cr: CrOpt = 0.1,
+    snr_source: SnrSourceOpt = DEFAULT_SNR_SOURCE,
+    channel: ChannelOpt = Channel.analog,
+    bits: BitsOpt = 2,
+    modulation: Modulation = typer.Option(Modulation.qpsk, "--modulation", help="Modulation of the digital link"),
+    devices: KOpt = 4,
+    source_epochs: SourceEpochsOpt = DEFAULT_SOURCE_EPOCHS,
+    batch_size: int = typer.Option(16, "--batch-size", help="Samples per step of source training"),
+    seed: SeedOpt = 0,
     finetune_backbone: bool = typer.Option(False, "--finetune-backbone", help="Train E_SRE end to end (GPU job)"),
-    max_per_class: Optional[int] = typer.Option(None, help="Use only the first N images of each class (quick runs)"),
-    cache_dir: Optional[Path] = typer.Option(None, help="Feature cache directory (default ~/.cache/edge_emulator/features)"),
-    verbose: bool = typer.Option(False, "--verbose", "-v"),
+    verbose: VerboseOpt = False,
 ) -> None:
     """Train the system on a labeled source domain; report accuracy on every other domain."""
     from ..config import TrainConfig, parse_snr
     from ..training.run import run_train
 
     setup_logging(verbose)
-    m = run_train(data=data, source=source, out=out, backbone=backbone, weights=weights, cr=cr,
-                  snr_db=parse_snr(snr, devices), channel=channel, bits=bits, num_devices=devices,
-                  train_cfg=TrainConfig(epochs=epochs, batch_size=batch_size, seed=seed, device=device,
+    snr_db = parse_snr(snr_source, devices)
+    feat.check()
+    m = run_train(data=feat.data, source=source, out=out, backbone=feat.backbone, weights=feat.weights, cr=cr,
+                  snr_db=snr_db, channel=channel, bits=bits, num_devices=devices,
+                  train_cfg=TrainConfig(epochs=source_epochs, batch_size=batch_size, seed=seed, device=feat.compute,
                                         finetune_backbone=finetune_backbone),
-                  max_per_class=max_per_class, cache_dir=cache_dir, modulation=modulation)
+                  max_per_class=feat.max_per_class, cache_dir=feat.cache_dir, modulation=modulation,
+                  say=note)
     rows = [{"domain": m["source"] + " (source, held out)", "accuracy": m["source_accuracy"]}]
     rows += [{"domain": d, "accuracy": a} for d, a in m["target_accuracy"].items()]
-    print_table(f"{backbone} CR {cr} {channel} SNR {snr} dB", rows)
+    print_table(f"{feat.backbone} CR {cr} {channel} SNR {snr_source} dB", rows)
     console.print(f"features {m['feature_seconds']:.1f} s (extraction {m['extract_seconds']:.1f} s), "
                   f"training {m['train_seconds']:.1f} s; checkpoint and metrics.json in {out}")
 
@@ -56,31 +56,31 @@ def train(
 @friendly
 def eval_cmd(
     checkpoint: Path = typer.Option(..., "--checkpoint", help="Checkpoint directory from `train` or `adapt`"),
-    data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP),
+    data: DataOpt = None,
     domain: str = typer.Option(..., "--domain", help="Domain to evaluate on"),
-    snr: Optional[str] = typer.Option(None, help="Evaluate at this SNR (dB; one or per device) instead of the trained one"),
-    channel: Optional[str] = typer.Option(None, help="Override the link: analog or digital"),
+    link_snr: LinkSnrOpt = None,
+    channel: Optional[Channel] = typer.Option(None, "--channel", help="Override the link: analog or digital"),
     bits: Optional[int] = typer.Option(None, "--bits", "--qb", help="Override q_b"),
     out: Optional[Path] = typer.Option(None, "--out", help="Where to write eval.json and the confusion matrix PNG (default: the checkpoint)"),
-    max_per_class: Optional[int] = typer.Option(None, help="Use only the first N images of each class"),
-    cache_dir: Optional[Path] = typer.Option(None, help="Feature cache directory"),
-    seed: int = typer.Option(0, help="Seed of the channel noise (and fading gains)"),
-    fading: str = typer.Option("none", "--fading", help="Block fading of every link: none, rayleigh, rician (--snr is then the average SNR)"),
+    max_per_class: MaxPerClassOpt = None,
+    cache_dir: CacheDirOpt = None,
+    seed: int = typer.Option(0, "--seed", help="Seed of the channel noise (and fading gains)"),
+    fading: Fading = typer.Option(Fading.none, "--fading", help="Block fading of every link (--link-snr is then the average SNR)"),
     rician_k: float = typer.Option(4.0, "--rician-k", help="Rician K-factor, linear (LOS over scattered power)"),
     coherence: int = typer.Option(1, "--coherence", help="Coherence time in frames (samples of the domain, in order)"),
-    csi: str = typer.Option("perfect", "--csi", help="Receiver's gain for zero-forcing: perfect, or estimated (LS on --pilots pilots)"),
+    csi: CSI = typer.Option(CSI.perfect, "--csi", help="Receiver's gain for zero-forcing: perfect, or estimated (LS on --pilots pilots)"),
     pilots: int = typer.Option(4, "--pilots", help="Pilot symbols per frame for --csi estimated"),
     shadowing: float = typer.Option(0.0, "--shadowing", help="Log-normal shadowing sigma in dB (0: none; one draw per link)"),
     snr_schedule: Optional[str] = typer.Option(None, "--snr-schedule", help="Per-link SNR over time, e.g. 1:0s=5,60s=-15 (links 1..K, ';' between links); frame i is at t = i/--fps"),
-    interp: str = typer.Option("step", "--snr-interp", help="--snr-schedule between points: step or linear (in dB)"),
+    interp: Interp = typer.Option(Interp.step, "--snr-interp", help="--snr-schedule between points: step or linear (in dB)"),
     fps: float = typer.Option(4.0, "--fps", help="Frames per second of the evaluated stream (for --snr-schedule)"),
-    verbose: bool = typer.Option(False, "--verbose", "-v"),
+    verbose: VerboseOpt = False,
 ) -> None:
     """Accuracy of a checkpoint on one domain, and its confusion matrix."""
     from ..evaluate import run_eval
 
     setup_logging(verbose)
-    r = run_eval(checkpoint=checkpoint, data=data, domain=domain, snr=snr, channel=channel, bits=bits, out=out,
+    r = run_eval(checkpoint=checkpoint, data=data, domain=domain, snr=link_snr, channel=channel, bits=bits, out=out,
                  max_per_class=max_per_class, cache_dir=cache_dir, seed=seed, fading=fading, rician_k=rician_k,
                  coherence=coherence, csi=csi, pilots=pilots, shadowing_db=shadowing,
                  snr_schedule=snr_schedule, interp=interp, fps=fps)

@@ -24,15 +24,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..config import DEFAULT_ADAPT_AFTER, DEFAULT_SNR_SOURCE, TrainConfig
 from ..transport import KeySpace, ZenohConfig, free_port, open_session
 from .common import FrameRanges, write_json_atomic
 from .procs import Child, child_env, write_key_file, wait_port
 
 log = logging.getLogger(__name__)
 
-#: the demo's harsher target links: the source model was trained at SOURCE_SNR on clean links
-DEFAULT_SOURCE_SNR = 10.0
-DEFAULT_TARGET_SNR = "2,0,-2,0"
+#: the demo's scenario: a source model trained at DEMO_SNR_SOURCE, devices on harsher links
+DEMO_SNR_SOURCE = "10"
+DEMO_LINK_SNR = "2,0,-2,0"
 
 
 @dataclass
@@ -44,23 +45,24 @@ class UpOptions:
     checkpoint: Path | None = None
     fps: float = 4.0
     duration: float = 120.0
-    adapt_after: int = 80
+    adapt_after: int = DEFAULT_ADAPT_AFTER
     report: Path | None = None
     out: Path = Path("runs/up")
-    snr: str | None = DEFAULT_TARGET_SNR  # the devices' actual links (None: the checkpoint's SNR)
+    link_snr: str | None = None  # the devices' actual links (None: the checkpoint's SNR)
     snr_target: str | None = None  # DASEIN step-2 SNR override (None: the server's estimate)
     after_redeploy: float | None = None  # stop this long after the redeploy (None: run the duration)
-    # source training when no checkpoint is given (fast CPU settings)
-    backbone: str | None = None  # None: mobilenet_v2 with ImageNet weights when they resolve, else resnet18
-    weights: str = "auto"  # auto | imagenet | none | PATH
-    epochs: int = 30
-    source_snr: float = DEFAULT_SOURCE_SNR
+    # source training when no checkpoint is given (the defaults of `edge-emu train`)
+    backbone: str = "mobilenet_v2"
+    weights: str = "auto"  # auto | imagenet | none | PATH (models.extractor.resolve_weights)
+    source_epochs: int = TrainConfig.epochs
+    snr_source: str = f"{DEFAULT_SNR_SOURCE:g}"
     cr: float = 0.1
     builtin_per_class: int = 40
     max_per_class: int | None = None  # None: the checkpoint's (20 per class when training on built-in data)
-    # adaptation
-    adapt_epochs: int = 30
-    finetune_epochs: int = 10
+    # adaptation (None: the preset's, as in `edge-emu adapt`)
+    adapt_epochs: int | None = None
+    finetune_epochs: int | None = None
+    adapt_batch_size: int | None = None
     # processes
     deadline_ms: float = 500.0
     offer_every: int = 1
@@ -76,10 +78,12 @@ class UpOptions:
 
 def demo_options(out: Path, duration: float = 150.0, **overrides) -> UpOptions:
     """What ``make demo`` (``edge-emu demo``) runs: ``up --devices 4`` on the built-in data, the source
-    model trained first on ``render`` (MobileNetV2 ImageNet features when they resolve), the devices
-    replaying ``clutter`` over harsher links, one live redeploy, stopped 40 s after it."""
+    model trained first on ``render`` at 10 dB for 30 epochs (MobileNetV2 ImageNet features when they
+    resolve), the devices replaying ``clutter`` over harsher links, one live redeploy (30 + 10 epochs,
+    batch 16), stopped 40 s after it."""
     kw = dict(devices=4, out=Path(out), duration=duration, adapt_after=80, adapt_epochs=30, finetune_epochs=10,
-              after_redeploy=40.0)
+              adapt_batch_size=16, after_redeploy=40.0, link_snr=DEMO_LINK_SNR, snr_source=DEMO_SNR_SOURCE,
+              source_epochs=30)
     kw.update(overrides)
     return UpOptions(**kw)
 
@@ -88,55 +92,47 @@ class Stopped(Exception):
     pass
 
 
-#: shown when ``--weights auto`` finds no ImageNet file: the run still works, but shows nothing
-RANDOM_FEATURES_WARNING = (
-    "warning: no ImageNet weights for {bb} ({why}); this run uses random-init {fallback} features and will "
-    "NOT show adaptation (accuracy stays near chance). Install them with: pip install --no-deps {req}")
-
-
-def resolve_backbone(o: "UpOptions", say=print) -> tuple[str, str]:
-    """(backbone, weights) of the source model ``up`` trains first.
-
-    ``auto``: ``backbone`` (default mobilenet_v2) with ImageNet weights when they resolve (hub cache,
-    the pinned wheel, torchvision's download; see ``models.extractor.resolve_imagenet``), else a
-    warning and random init (resnet18 unless ``--backbone`` is given). ``imagenet``: the same lookup,
-    a one-line error when it fails."""
-    from ..models.extractor import PACKAGED_WEIGHTS, WeightsError, resolve_imagenet
-
-    if o.weights in ("auto", "imagenet"):
-        bb = o.backbone or "mobilenet_v2"
-        try:
-            found = resolve_imagenet(bb)
-        except WeightsError as exc:
-            if o.weights == "imagenet":
-                raise
-            fallback = o.backbone or "resnet18"
-            pk = PACKAGED_WEIGHTS.get(bb) or PACKAGED_WEIGHTS["mobilenet_v2"]
-            say(RANDOM_FEATURES_WARNING.format(bb=bb, why=str(exc).split(":")[0], fallback=fallback,
-                                               req=pk.requirement))
-            return fallback, "none"
-        say(f"{bb}: ImageNet weights {found.weights} from {found.origin}")
-        return bb, "imagenet"
-    return o.backbone or "resnet18", o.weights
-
-
-def _train_source(o: UpOptions, out: Path, say, backbone: str, weights: str) -> Path:
+def _train_source(o: UpOptions, out: Path, say, snr_source: list[float]) -> Path:
     from ..config import TrainConfig
     from ..training.run import run_train
 
-    what = {"none": "random init", "imagenet": "ImageNet weights"}.get(weights, weights)
-    say(f"no checkpoint given: training a source model ({backbone}, {what}, {o.epochs} epochs, "
-        f"SNR {o.source_snr:g} dB) on {'the built-in data' if o.data is None else o.data} ...")
+    snr = ",".join(f"{s:g}" for s in sorted(set(snr_source)))
+    say(f"no checkpoint given: training a source model ({o.backbone}, weights {o.weights}, {o.source_epochs} "
+        f"epochs, SNR {snr} dB) on {'the built-in data' if o.data is None else o.data} ...")
     t0 = time.perf_counter()
-    m = run_train(data=o.data, source=o.source, out=out, backbone=backbone, weights=weights, cr=o.cr,
-                  snr_db=[o.source_snr] * o.devices, num_devices=o.devices,
-                  train_cfg=TrainConfig(epochs=o.epochs, seed=o.seed),
+    m = run_train(data=o.data, source=o.source, out=out, backbone=o.backbone, weights=o.weights, cr=o.cr,
+                  snr_db=snr_source, num_devices=o.devices,
+                  train_cfg=TrainConfig(epochs=o.source_epochs, seed=o.seed),
                   max_per_class=o.max_per_class if o.max_per_class is not None else (20 if o.data is None else None),
-                  builtin_per_class=o.builtin_per_class, show_progress=False)
+                  builtin_per_class=o.builtin_per_class, show_progress=False, say=say)
     tgt = ", ".join(f"{d} {a:.1%}" for d, a in m["target_accuracy"].items())
-    say(f"source model: {m['source']} {m['source_accuracy']:.1%} (held out); other domains at {o.source_snr:g} dB: "
+    say(f"source model: {m['source']} {m['source_accuracy']:.1%} (held out); other domains at {snr} dB: "
         f"{tgt} ({time.perf_counter() - t0:.0f} s)")
     return out
+
+
+def check_options(o: UpOptions) -> dict[str, list[float] | None]:
+    """Every option, checked before any work (no source model is trained for a run that would fail);
+    returns the parsed SNRs (link_snr, snr_target, snr_source; None: not given)."""
+    from ..adapt.config import DEFAULT_PRESET, AdaptConfig
+    from ..config import ConfigError, SystemConfig, TrainConfig, parse_snr
+
+    if o.devices < 1:
+        raise ConfigError(f"--devices must be >= 1, got {o.devices}")
+    for name, v in (("--fps", o.fps), ("--duration", o.duration)):
+        if not v > 0:
+            raise ConfigError(f"{name} must be > 0, got {v}")
+    if o.adapt_after < 1:
+        raise ConfigError(f"--adapt-after must be >= 1, got {o.adapt_after}")
+    snrs = {name: parse_snr(getattr(o, name), o.devices) if getattr(o, name) else None
+            for name in ("link_snr", "snr_target", "snr_source")}
+    AdaptConfig.from_preset(DEFAULT_PRESET, epochs=o.adapt_epochs, finetune_epochs=o.finetune_epochs,
+                            batch_size=o.adapt_batch_size).validate()
+    if not o.checkpoint:
+        TrainConfig(epochs=o.source_epochs, seed=o.seed).validate()
+        SystemConfig(num_classes=2, num_devices=o.devices, backbone=o.backbone, feature_dim=1, cr=o.cr,
+                     snr_db=snrs["snr_source"])
+    return snrs
 
 
 def _live_table(snap: dict, K: int, elapsed: float, o: UpOptions, link_snr: list[float] | None):
@@ -173,17 +169,10 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
     """Run the system (module docstring). ``listener`` / ``rejects``: handed to the
     :class:`~.monitor.Monitor` (the live dashboard's state and its refusal counter)."""
     from ..checkpoint import read_config
-    from ..config import parse_snr
+    from ..config import ConfigError
     from .monitor import Monitor
 
-    if o.devices < 1:
-        raise ValueError(f"--devices must be >= 1, got {o.devices}")
-    if not o.fps > 0:
-        raise ValueError(f"--fps must be > 0, got {o.fps}")
-    if o.duration <= 0:
-        raise ValueError(f"--duration must be > 0, got {o.duration}")
-    if o.adapt_after < 1:
-        raise ValueError(f"--adapt-after must be >= 1, got {o.adapt_after}")
+    snrs = check_options(o)
     out = Path(o.out)
     out.mkdir(parents=True, exist_ok=True)
     logs, stats_dir, state_dir = out / "logs", out / "stats", out / "adapter-state"
@@ -205,16 +194,16 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
     try:
         if o.checkpoint:
             ckpt = Path(o.checkpoint)
+            if int(read_config(ckpt)["system"]["num_devices"]) != o.devices:
+                raise ConfigError(f"the checkpoint has {read_config(ckpt)['system']['num_devices']} devices, "
+                                  f"--devices is {o.devices}")
         else:
-            backbone, weights = resolve_backbone(o, say)
-            ckpt = _train_source(o, out / "source", say, backbone, weights)
+            ckpt = _train_source(o, out / "source", say, snrs["snr_source"])
         meta = read_config(ckpt)
         mpc = o.max_per_class if o.max_per_class is not None else meta.get("max_per_class")
-        K = int(meta["system"]["num_devices"])
-        if K != o.devices:
-            raise ValueError(f"the checkpoint has {K} devices, --devices is {o.devices}")
-        link_snr = parse_snr(o.snr, K) if o.snr else list(meta["system"]["snr_db"])
-        snr_target = parse_snr(o.snr_target, K) if o.snr_target else None
+        K = o.devices
+        link_snr = snrs["link_snr"] or list(meta["system"]["snr_db"])
+        snr_target = snrs["snr_target"]
         port = o.port or free_port()
         ep = f"tcp/127.0.0.1:{port}"
         # a fresh signing key, in a 0600 file (never in the children's environment)
@@ -238,15 +227,17 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
                          "--stats", str(stats_dir / "server.json"), "--state-file", str(party_dir / "server.json"),
                          *common])
         ad_args = ["adapter", "--checkpoint", str(ckpt), "--state-dir", str(state_dir),
-                   "--adapt-after", str(o.adapt_after), "--epochs", str(o.adapt_epochs),
-                   "--finetune-epochs", str(o.finetune_epochs), "--seed", str(o.seed),
+                   "--adapt-after", str(o.adapt_after), "--seed", str(o.seed),
                    "--stats", str(stats_dir / "adapter.json"), *data_args, *common]
+        for flag, v in (("--adapt-epochs", o.adapt_epochs), ("--finetune-epochs", o.finetune_epochs),
+                        ("--batch-size", o.adapt_batch_size)):
+            ad_args += [flag, str(v)] if v is not None else []
         if snr_target:
             ad_args += ["--snr-target", ",".join(f"{s:g}" for s in snr_target)]
         spawn("adapter", ad_args)
         for k in range(K):
             args = ["device", "--checkpoint", str(ckpt), "--index", str(k), "--fps", str(o.fps), "--t0", str(t0),
-                    "--snr", f"{link_snr[k]:g}", "--offer-every", str(o.offer_every), "--seed", str(o.seed),
+                    "--link-snr", f"{link_snr[k]:g}", "--offer-every", str(o.offer_every), "--seed", str(o.seed),
                     "--stats", str(stats_dir / f"device-{k}.json"), "--state-file", str(party_dir / f"device-{k}.json"),
                     *data_args, *common]
             if o.target:

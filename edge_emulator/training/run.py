@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
 from ..checkpoint import save_checkpoint
 from ..config import ConfigError, SystemConfig, TrainConfig, write_json
 from ..data import DatasetError
+from ..models.extractor import resolve_weights
 from ..pipeline import (Extractor, build_system, check_domain, configure_torch, default_source, domain_features,
                         domain_views, make_extractor, open_dataset, split_source)
 from ..progress import progress_bar
@@ -22,16 +23,19 @@ def run_train(*, data: str | None, source: str | None, out: Path, backbone: str 
               cr: float = 0.1, snr_db: list[float] | None = None, channel: str = "analog", bits: int = 2,
               num_devices: int = 4, train_cfg: TrainConfig | None = None, max_per_class: int | None = None,
               cache_dir: Path | None = None, show_progress: bool | None = None, modulation: str = "qpsk",
-              builtin_per_class: int = 60) -> dict[str, Any]:
+              builtin_per_class: int = 60, say: Callable[[str], Any] = print) -> dict[str, Any]:
+    """``weights``: auto | imagenet | none | PATH, resolved (after every other check) by
+    :func:`~edge_emulator.models.extractor.resolve_weights`, which ``say``s what it found."""
     train_cfg = train_cfg or TrainConfig()
     train_cfg.validate()
+    snr_db = snr_db if snr_db is not None else [5.0] * num_devices
+    # Validate the whole configuration before any work (the classes come with the data).
+    SystemConfig(num_classes=2, num_devices=num_devices, backbone=backbone, weights=weights,
+                 feature_dim=1, cr=cr, channel=channel, snr_db=snr_db, bits=bits, modulation=modulation)
+    weights = resolve_weights(backbone, weights, say)
     configure_torch()
     folder = open_dataset(data, per_class=builtin_per_class)
     source = check_domain(folder, source or default_source(folder))
-    snr_db = snr_db if snr_db is not None else [5.0] * num_devices
-    # Validate the whole configuration before the expensive part.
-    SystemConfig(num_classes=len(folder.classes), num_devices=num_devices, backbone=backbone, weights=weights,
-                 feature_dim=1, cr=cr, channel=channel, snr_db=snr_db, bits=bits, modulation=modulation)
     t0 = time.perf_counter()
     torch.manual_seed(train_cfg.seed)  # compressor / decoder initialisation is reproducible by seed
     ex = make_extractor(backbone, weights, seed=train_cfg.seed)
