@@ -1,7 +1,7 @@
-"""Added transport latency per frame at a paced load (target (b)), measured.
+"""Latency per frame at a paced load: the edge server beside a bare subscriber, in the same run.
 
     python bench/bench_latency.py [--devices 4] [--fps 25] [--seconds 20] [--repeat 3]
-                                  [--out runs/bench/latency.json]
+                                  [--receivers server,bare] [--out FILE.json]
 
 The real ``edge-emu router`` and ``edge-emu server`` processes; one publisher process per
 device (as in a deployment, each device its own process and session) puts pre-encoded
@@ -11,6 +11,12 @@ thing in its subscriber callback and reports, per decoded frame, ``transport_ms`
 ``t_recv - t_send`` over the frame's K views (``server/predictions``). Both stamps are the same
 machine clock, so this is exactly the device-publish -> router -> server-receive latency added
 by the transport (serialisation, loopback TCP twice, zenoh routing, the callback hand-off).
+
+Per frame, besides ``transport_ms``, the *done* latency: from the last ``t_send`` of the frame's
+K views (the publishers report what they stamped) to the moment the receiver is done with the
+frame: the server's ``t_decision`` (its prediction decoded, in the prediction message), the bare
+subscriber's receipt of the frame's last view. ``added_*_ms`` in the summary = server minus bare,
+repeat by repeat: what the emulator's server adds to the transport.
 
 Prints p50 / p90 / p99 / max over all frames of each run, and the spread over ``--repeat``
 runs. Loopback only, multicast scouting off, bounded by ``--seconds``.
@@ -28,7 +34,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import Proc, busy_fraction, child_env, cli, machine, make_checkpoint, pct, spread, start_router, write_result  # noqa: E402
+from _common import (  # noqa: E402
+    Proc, busy_fraction, child_env, cli, loadavg, machine, make_checkpoint, pct, spread, start_router, write_result,
+)
+from bench_server import CLOCK_FPS, FRAME_BASE  # noqa: E402
 
 
 def device_publisher(ep, K, a_out, k, fps, seconds, ready, go, out, express=False):
@@ -51,6 +60,7 @@ def device_publisher(ep, K, a_out, k, fps, seconds, ready, go, out, express=Fals
         ready.put(k)
         t_start = go.get(timeout=60)  # a shared unix time for frame 0
         n = int(seconds * fps)
+        stamps: list[float] = []
         for f in range(n):
             due = t_start + f / fps
             while True:
@@ -61,9 +71,11 @@ def device_publisher(ep, K, a_out, k, fps, seconds, ready, go, out, express=Fals
             pack_q(buf, f_at, FRAME_BASE + f)
             t = time.time()
             pack_d(buf, marks[0], t)
-            pack_d(buf, marks[1], time.time())
+            t_send = time.time()
+            pack_d(buf, marks[1], t_send)
             pub.put(bytes(buf))
-        out.put((k, n))
+            stamps.append(t_send)
+        out.put((k, n, stamps))
         time.sleep(0.5)
 
 
@@ -78,7 +90,7 @@ def on(sample):
     m = decode(sample.payload, "features")
     with lock:
         d = per_frame.setdefault(m["frame"], [])
-        d.append((t - m["t_send"]) * 1e3)
+        d.append(((t - m["t_send"]) * 1e3, t))
         if len(per_frame) >= n and all(len(v) >= K for v in per_frame.values()):
             done.set()
 with open_session(ZenohConfig(connect=[ep])) as s:
@@ -108,14 +120,17 @@ def one_run(K: int, fps: float, seconds: float, work: Path, log_dir: Path, recei
     try:
         bare_out = work / "bare.json"
         n_expected = int(seconds * fps)
-        if receiver == "server":
-            server = Proc("server", cli("server", "--checkpoint", str(ck), "--connect", ep, "--deadline-ms", "1000"),
+        if receiver == "server":  # its frame clock puts the publishers' frame ids at the present
+            t0 = time.time() - FRAME_BASE / CLOCK_FPS
+            server = Proc("server", cli("server", "--checkpoint", str(ck), "--connect", ep, "--deadline-ms", "1000",
+                                        "--fps", str(CLOCK_FPS), "--t0", repr(t0), "--frame-window", "3600"),
                           log_dir, child_env())
         else:  # a bare subscriber process: the transport alone, no emulator code on the receive side
             server = Proc("bare", [sys.executable, "-c", BARE, ep, str(K), str(n_expected), str(bare_out)],
                           log_dir, child_env())
         ks = KeySpace("default")
         lat: list[float] = []
+        decided: dict[int, float] = {}  # frame -> t_decision
         incomplete = [0]
         up = threading.Event()
         with open_session(ZenohConfig(connect=[ep])) as s:
@@ -123,6 +138,8 @@ def one_run(K: int, fps: float, seconds: float, work: Path, log_dir: Path, recei
                 m = decode(sample.payload, "prediction")
                 if m.get("transport_ms") is not None:
                     lat.append(float(m["transport_ms"]))
+                if m.get("t_decision") is not None:
+                    decided[int(m["frame"]) - FRAME_BASE] = float(m["t_decision"])
                 incomplete[0] += int(not m["complete"])
 
             s.declare_subscriber(ks.predictions(), on_pred)
@@ -144,7 +161,8 @@ def one_run(K: int, fps: float, seconds: float, work: Path, log_dir: Path, recei
             for q in gos:
                 q.put(t_start)
             sent = [out.get(timeout=seconds + 60) for _ in procs]
-            n_frames = min(n for _, n in sent)
+            n_frames = min(n for _, n, _ in sent)
+            last_send = [max(st[f] for _, _, st in sent) for f in range(n_frames)]
             end = time.monotonic() + 10
             if receiver == "server":
                 while len(lat) < n_frames and time.monotonic() < end:
@@ -155,16 +173,20 @@ def one_run(K: int, fps: float, seconds: float, work: Path, log_dir: Path, recei
 
                 per = json.loads(bare_out.read_text())
                 frames = sorted(per, key=int)
-                lat = [max(per[f]) for f in frames]
-                views = [x for f in frames[int(fps):] for x in per[f]]
+                lat = [max(x[0] for x in per[f]) for f in frames]
+                views = [x[0] for f in frames[int(fps):] for x in per[f]]
+                decided = {int(f) - FRAME_BASE: max(x[1] for x in per[f]) for f in frames if len(per[f]) >= K}
         warm = lat[int(fps):]  # the first second is warm-up (connections, first allocations)
+        done = [(decided[f] - last_send[f]) * 1e3 for f in range(int(fps), n_frames) if f in decided]
         extra = {}
         if receiver != "server":
             extra = {"per_view_p50_ms": round(pct(views, 50), 3), "per_view_p99_ms": round(pct(views, 99), 3)}
         return {"receiver": receiver, "express": express, **extra, "devices": K, "fps": fps, "frames": len(lat), "frames_sent": n_frames, "incomplete": incomplete[0],
                 "p50_ms": round(pct(warm, 50), 3), "p90_ms": round(pct(warm, 90), 3),
                 "p99_ms": round(pct(warm, 99), 3), "max_ms": round(max(warm), 3),
-                "mean_ms": round(sum(warm) / len(warm), 3)}
+                "mean_ms": round(sum(warm) / len(warm), 3),
+                "done_frames": len(done), "done_p50_ms": round(pct(done, 50), 3), "done_p99_ms": round(pct(done, 99), 3),
+                "done_max_ms": round(max(done), 3)}
     finally:
         for p in procs:
             p.join(10)
@@ -181,25 +203,37 @@ def main() -> None:
     ap.add_argument("--fps", type=float, default=25.0, help="frames per second of every device")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--receiver", choices=("server", "bare"), default="server",
+    ap.add_argument("--receivers", default="server,bare",
                     help="server: the real `edge-emu server`; bare: a plain subscriber process (the transport alone)")
     ap.add_argument("--express", action="store_true", help="publish with express=True (no batching), as an option")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
-    if not (1 <= a.devices <= 64 and 0 < a.fps <= 1000 and 0 < a.seconds <= 300 and 1 <= a.repeat <= 10):
-        raise SystemExit("bounds: 1..64 devices, fps <= 1000, <= 300 s, <= 10 repeats")
+    receivers = a.receivers.split(",")
+    if not (1 <= a.devices <= 64 and 0 < a.fps <= 1000 and 0 < a.seconds <= 300 and 1 <= a.repeat <= 10
+            and set(receivers) <= {"server", "bare"}):
+        raise SystemExit("bounds: 1..64 devices, fps <= 1000, <= 300 s, <= 10 repeats, receivers server,bare")
     info = machine()
     info["busy_before"] = round(busy_fraction(1.0), 2)
     runs = []
     with tempfile.TemporaryDirectory(prefix="bench-latency-") as tmp:
         for rep in range(a.repeat):
-            r = one_run(a.devices, a.fps, a.seconds, Path(tmp), Path(tmp) / "logs", a.receiver, a.express)
-            r["repeat"] = rep
-            print(f"rep {rep}: p50 {r['p50_ms']} ms  p99 {r['p99_ms']} ms  max {r['max_ms']} ms  "
-                  f"({r['frames']} frames, {r['incomplete']} incomplete)", file=sys.stderr, flush=True)
-            runs.append(r)
+            for receiver in receivers:
+                r = one_run(a.devices, a.fps, a.seconds, Path(tmp), Path(tmp) / "logs", receiver, a.express)
+                r["repeat"] = rep
+                print(f"rep {rep} {receiver:6s}: done p50 {r['done_p50_ms']} ms  p99 {r['done_p99_ms']} ms  "
+                      f"max {r['done_max_ms']} ms  (transport p50 {r['p50_ms']} ms; {r['done_frames']} frames, "
+                      f"{r['incomplete']} incomplete)", file=sys.stderr, flush=True)
+                runs.append(r)
     info["busy_after"] = round(busy_fraction(1.0), 2)
-    summary = {q: spread([r[q] for r in runs]) for q in ("p50_ms", "p99_ms", "max_ms")}
+    info["loadavg_after"] = loadavg()
+    summary = {rc: {q: spread([r[q] for r in runs if r["receiver"] == rc])
+                    for q in ("p50_ms", "p99_ms", "max_ms", "done_p50_ms", "done_p99_ms", "done_max_ms")}
+               for rc in receivers}
+    if {"server", "bare"} <= set(receivers):
+        for q in ("p50", "p99"):
+            pairs = [(r, b) for r in runs if r["receiver"] == "server" for b in runs
+                     if b["receiver"] == "bare" and b["repeat"] == r["repeat"]]
+            summary[f"added_{q}_ms"] = spread([round(r[f"done_{q}_ms"] - b[f"done_{q}_ms"], 3) for r, b in pairs])
     write_result(a.out, {"bench": "latency", "args": vars(a) | {"out": str(a.out)}, "machine": info,
                          "summary": summary, "runs": runs})
 

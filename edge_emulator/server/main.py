@@ -8,6 +8,10 @@ every ``poll_s`` seconds, so a server restarted while the adapter was down catch
 frame clock when it is not given ``--fps`` / ``--t0``: views are refused (``no_clock``) until a
 strict majority of the devices announce the same clock, and after that only frames within
 ``--frame-window`` seconds of the clock are accepted.
+
+Features are pulled from a FIFO queue by their own thread (:func:`receive_features`), which files
+each view and decodes the frames it completed at once, in batches under load; the main loop
+decodes the frames whose deadline passed and publishes the SNR estimates.
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import zenoh
 
 from ..transport import KeySpace, WireError, ZenohConfig, device_index, encode, load_key, safe_callback
 from ..transport.fastwire import PredictionEncoder
@@ -45,6 +51,35 @@ class ServerOptions:
     insecure_dev_key: bool = False
     state_file: Path | None = None  # the highest version accepted, persisted (replays refused after a restart)
     poll_s: float = 2.0  # ask the adapter's queryable for the latest commit this often
+
+
+FEATURES_QUEUE = 4096  # features received and not yet filed; when full, zenoh holds the rest back (no loss)
+MAX_BATCH = 512  # views filed before the frames they completed are decoded
+
+
+def receive_features(sub, file_view, core, publish) -> None:
+    """The features' own thread: take what has arrived (blocking only when nothing has), file
+    each view, then decode every frame those views completed in one batch and publish.
+
+    Pulling from a FIFO channel instead of a per-sample callback costs no GIL hand-off per
+    message, and a burst of views is decoded with one matrix product, while a lone frame is
+    decoded as soon as its last view is in (no tick to wait for)."""
+    while True:
+        try:
+            sample = sub.recv()
+        except zenoh.ZError:  # undeclared: the server is stopping
+            return
+        for _ in range(MAX_BATCH):
+            file_view(sample)  # refusals are counted by reason, never raised
+            try:
+                sample = sub.try_recv()
+            except zenoh.ZError:
+                sample = None
+            if sample is None:
+                break
+        else:
+            file_view(sample)
+        publish(core.decode(core.take_ready()))
 
 
 def run_server(o: ServerOptions) -> dict[str, Any]:
@@ -116,11 +151,14 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
         def on_features(sample) -> None:
             key = str(sample.key_expr)
             k = feature_keys.get(key)
-            if core.on_features(sample.payload, device_index(key) if k is None else k):
-                publish(core.decode(core.take_ready()))  # on this thread, at once: no hand-off
+            core.on_features(sample.payload, device_index(key) if k is None else k)
 
-        subs = [session.declare_subscriber(ks.features_all(), safe_callback(on_features, rt.rejects, name="features")),
-                session.declare_subscriber(ks.rollout_server_all(), safe_callback(on_bundle, rt.rejects, name="bundle")),
+        sub_features = session.declare_subscriber(ks.features_all(), zenoh.handlers.FifoChannel(FEATURES_QUEUE))
+        receiver = threading.Thread(target=receive_features, name="features", daemon=True,
+                                    args=(sub_features, safe_callback(on_features, rt.rejects, name="features"),
+                                          core, publish))
+        receiver.start()
+        subs = [session.declare_subscriber(ks.rollout_server_all(), safe_callback(on_bundle, rt.rejects, name="bundle")),
                 session.declare_subscriber(ks.rollout_commit(), safe_callback(on_commit, rt.rejects, name="commit")),
                 session.declare_subscriber(f"{ks.prefix}/status/device/*",
                                            safe_callback(on_device_status, rt.rejects, name="device status"))]
@@ -146,6 +184,8 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
         publish(core.drain())
         poller.stop()
         alive.undeclare()
+        sub_features.undeclare()  # closes its queue: the receiver's recv() returns
+        receiver.join(5.0)
         for s in subs:
             s.undeclare()
     finally:
