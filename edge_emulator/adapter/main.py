@@ -29,7 +29,7 @@ from typing import Any
 
 import zenoh
 
-from ..config import DEFAULT_ADAPT_AFTER
+from ..config import DEFAULT_ADAPT_AFTER, SERVICE_BATCH_SIZE
 from ..transport import KeySpace, ZenohConfig, device_index, encode, load_key, publish_bundle, safe_callback
 from ..emulator.common import FrameClock, ProcessRuntime, limit_threads, rollout_all, status_all, status_key_party
 from ..emulator.net import AliveTracker, block_publisher
@@ -48,9 +48,9 @@ class AdapterOptions:
     key_file: Path | None = None  # the signing key's file (0600), or the systemd credential edge-emu-key
     adapt_after: int = DEFAULT_ADAPT_AFTER
     snr_target: list[float] | None = None
-    epochs: int | None = None  # DASEIN step 1, step 2, batch size (None: the preset's)
+    epochs: int | None = None  # DASEIN step 1, step 2 (None: the preset's)
     finetune_epochs: int | None = None
-    batch_size: int | None = None
+    batch_size: int = SERVICE_BATCH_SIZE
     seed: int = 0
     margin_s: float = 0.5
     ack_timeout_s: float = 60.0

@@ -8,11 +8,12 @@ from typing import Annotated, Optional
 
 import typer
 
+from ..config import SERVICE_BATCH_SIZE
 from ._app import app, console, err_console, friendly, print_table, setup_logging
 from .dashboard import DEFAULT_DASHBOARD_PORT, DashboardHostOpt, DashboardPortOpt, up_dashboard
 from .options import (DEFAULT_ADAPT_AFTER, DEFAULT_BACKBONE, DEFAULT_SNR_SOURCE, DEFAULT_SOURCE_EPOCHS,
                       DEFAULT_WEIGHTS, AdaptAfterOpt, AdaptEpochsOpt,
-                      BackboneOpt, BatchSizeOpt, DataOpt, FinetuneEpochsOpt, KOpt, LinkSnrOpt, Peer, Process,
+                      BackboneOpt, DataOpt, FinetuneEpochsOpt, KOpt, LinkSnrOpt, Peer, Process,
                       SnrSourceOpt, SnrTargetOpt, SourceEpochsOpt, StateFileOpt, SystemOpt, VerboseOpt, WeightsOpt,
                       takes)
 
@@ -197,7 +198,7 @@ def adapter(
     snr_target: SnrTargetOpt = None,
     adapt_epochs: AdaptEpochsOpt = None,
     finetune_epochs: FinetuneEpochsOpt = None,
-    batch_size: BatchSizeOpt = None,
+    batch_size: int = typer.Option(SERVICE_BATCH_SIZE, "--batch-size", help="n_b of the service's DASEIN (it adapts on tens of samples: 16, not the dsan preset's 32)"),
     seed: int = typer.Option(0, "--seed"),
     margin: float = typer.Option(0.5, "--margin", help="Commit the switch this many seconds (and at least 2 frames) ahead of the devices"),
     ack_timeout: float = typer.Option(60.0, "--ack-timeout", help="Fail a rollout that a party does not acknowledge within this many seconds"),

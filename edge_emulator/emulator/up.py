@@ -62,7 +62,6 @@ class UpOptions:
     # adaptation (None: the preset's, as in `edge-emu adapt`)
     adapt_epochs: int | None = None
     finetune_epochs: int | None = None
-    adapt_batch_size: int | None = None
     # processes
     deadline_ms: float = 500.0
     offer_every: int = 1
@@ -79,10 +78,10 @@ class UpOptions:
 def demo_options(out: Path, duration: float = 150.0, **overrides) -> UpOptions:
     """What ``make demo`` (``edge-emu demo``) runs: ``up --devices 4`` on the built-in data, the source
     model trained first on ``render`` at 10 dB for 30 epochs (MobileNetV2 ImageNet features when they
-    resolve), the devices replaying ``clutter`` over harsher links, one live redeploy (30 + 10 epochs,
-    batch 16), stopped 40 s after it."""
+    resolve), the devices replaying ``clutter`` over harsher links, one live redeploy (30 + 10 epochs),
+    stopped 40 s after it."""
     kw = dict(devices=4, out=Path(out), duration=duration, adapt_after=80, adapt_epochs=30, finetune_epochs=10,
-              adapt_batch_size=16, after_redeploy=40.0, link_snr=DEMO_LINK_SNR, snr_source=DEMO_SNR_SOURCE,
+              after_redeploy=40.0, link_snr=DEMO_LINK_SNR, snr_source=DEMO_SNR_SOURCE,
               source_epochs=30)
     kw.update(overrides)
     return UpOptions(**kw)
@@ -126,8 +125,7 @@ def check_options(o: UpOptions) -> dict[str, list[float] | None]:
         raise ConfigError(f"--adapt-after must be >= 1, got {o.adapt_after}")
     snrs = {name: parse_snr(getattr(o, name), o.devices) if getattr(o, name) else None
             for name in ("link_snr", "snr_target", "snr_source")}
-    AdaptConfig.from_preset(DEFAULT_PRESET, epochs=o.adapt_epochs, finetune_epochs=o.finetune_epochs,
-                            batch_size=o.adapt_batch_size).validate()
+    AdaptConfig.from_preset(DEFAULT_PRESET, epochs=o.adapt_epochs, finetune_epochs=o.finetune_epochs).validate()
     if not o.checkpoint:
         TrainConfig(epochs=o.source_epochs, seed=o.seed).validate()
         SystemConfig(num_classes=2, num_devices=o.devices, backbone=o.backbone, feature_dim=1, cr=o.cr,
@@ -229,8 +227,7 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
         ad_args = ["adapter", "--checkpoint", str(ckpt), "--state-dir", str(state_dir),
                    "--adapt-after", str(o.adapt_after), "--seed", str(o.seed),
                    "--stats", str(stats_dir / "adapter.json"), *data_args, *common]
-        for flag, v in (("--adapt-epochs", o.adapt_epochs), ("--finetune-epochs", o.finetune_epochs),
-                        ("--batch-size", o.adapt_batch_size)):
+        for flag, v in (("--adapt-epochs", o.adapt_epochs), ("--finetune-epochs", o.finetune_epochs)):
             ad_args += [flag, str(v)] if v is not None else []
         if snr_target:
             ad_args += ["--snr-target", ",".join(f"{s:g}" for s in snr_target)]
