@@ -307,3 +307,31 @@ def test_adapter_rollout_persists_and_a_late_party_catches_up_through_the_querya
         torch.testing.assert_close(srv.states[1]["net.0.weight"], new.decoder.net[0].weight)
         assert rej.total == 0
         q.undeclare()
+
+
+def test_server_files_a_burst_like_one_view_at_a_time():
+    """on_features_many (the server's features thread) files a burst under one lock with the
+    same refusals, counted by reason, as on_features one by one."""
+    from edge_emulator.server.core import ServerCore
+
+    system = make_system()
+    a = system.cfg.a_out
+    z = np.random.default_rng(0).standard_normal((4, a)).astype(np.float32)
+    burst = [(feat(3, k, z[k]), k, time.time()) for k in range(4)]
+    burst += [(b"\xc1garbage", 0, time.time()), (feat(3, 1, z[1]), 1, time.time()), (feat(4, 9, z[0]), 9, time.time()),
+              (feat(4, 0, z[0]), 0, time.time())]
+    one, many = (ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=RejectCounter(),
+                            clock=FrameClock(fps=4.0, t0=time.time() - 1)) for _ in range(2))
+    completed = 0
+    for payload, k, t in burst:
+        try:
+            completed += one.on_features(payload, key_device=k, t_recv=t)
+        except WireError as e:
+            one.rejects.inc(e.reason)
+    assert many.on_features_many(burst) == completed == 1
+    assert many.rejects.snapshot() == one.rejects.snapshot() == {"not_msgpack": 1, "duplicate_view": 1,
+                                                                   "unknown_device": 1}
+    p1, p2 = one.decode(one.take_ready()), many.decode(many.take_ready())
+    assert [p["frame"] for p in p2] == [3] and p2[0]["complete"]
+    np.testing.assert_allclose(p1[0]["probs"], p2[0]["probs"])
+    assert many.counters["views"] == one.counters["views"] == 5 and len(many.open) == 1  # frame 4 waits

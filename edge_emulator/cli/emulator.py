@@ -131,7 +131,9 @@ def device(
     proc: Process,
     peer: Peer,
     checkpoint: Path = typer.Option(..., "--checkpoint", help="Checkpoint directory (from `train`)"),
-    index: int = typer.Option(..., "--index", "-k", help="Device index k (its view of each scene)"),
+    index: Optional[int] = typer.Option(None, "--index", "-k", help="Device index k (its view of each scene)"),
+    replay: bool = typer.Option(False, "--replay", help="Send the stream's cached backbone features (no backbone at run time): one process emulates many devices"),
+    ids: Optional[str] = typer.Option(None, "--ids", help="With --replay: the device ids this process hosts, e.g. 0-63 or 0,2,5-7"),
     data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP),
     domain: Optional[str] = typer.Option(None, "--domain", help="Target domain to replay (default: one that is not the source)"),
     fps: float = typer.Option(4.0, "--fps", help="Frames per second"),
@@ -145,12 +147,14 @@ def device(
     duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds of streaming"),
     state_file: StateFileOpt = None,
 ) -> None:
-    """Run device k: replay the target stream, encode view k, send it over its link."""
-    from ..device.main import DeviceOptions, run_device
+    """Run device k (or, with --replay --ids, many): replay the target stream, encode each view, send it over its link."""
+    from ..device.main import DeviceOptions, parse_ids, run_device
 
     _clock(fps, t0)
-    _setup("device", str(index), proc, peer)
-    run_device(DeviceOptions(checkpoint=checkpoint, index=index, connect=list(peer.connect or []), system=proc.system,
+    hosted = parse_ids(ids, index, replay)
+    _setup("device", str(hosted[0]) if len(hosted) == 1 else f"{hosted[0]}-{hosted[-1]}", proc, peer)
+    run_device(DeviceOptions(checkpoint=checkpoint, index=hosted[0], ids=hosted, replay=replay,
+                             connect=list(peer.connect or []), system=proc.system,
                              key=peer.key, key_file=peer.key_file, data=data, domain=domain,
                              max_per_class=max_per_class, builtin_per_class=builtin_per_class, fps=fps, t0=t0,
                              snr=link_snr, offer_every=offer_every, seed=seed, parent_pid=proc.parent_pid,

@@ -277,8 +277,12 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
 
 def stream_frames(session, ks: KeySpace, host: ProcessRuntime, agents: list[DeviceAgent], source,
                   o: DeviceOptions, K: int) -> None:
-    """Wait for the peers, then send every agent's view of each frame at the shared clock."""
+    """Wait for the peers, then send every agent's view of each frame at the shared clock.
+
+    The process-wide subscriptions (adapter status, liveliness) count their refusals in the
+    first hosted device's status, so a camera process reports every refusal it made."""
     adapter_state = {"state": None}
+    rejects = agents[0].rt.rejects
 
     def on_adapter(sample) -> None:
         msg = decode(sample.payload, "adapter_status")
@@ -287,8 +291,8 @@ def stream_frames(session, ks: KeySpace, host: ProcessRuntime, agents: list[Devi
             if msg["state"] == "committed" and msg["version"] > a.core.vm.active:
                 a.poller.poke()  # the adapter is (back) on a version this device does not run: ask now
 
-    sub = session.declare_subscriber(ks.adapter_status(), safe_callback(on_adapter, host.rejects, name="adapter_status"))
-    alive = AliveTracker(session, ks, host.rejects)
+    sub = session.declare_subscriber(ks.adapter_status(), safe_callback(on_adapter, rejects, name="adapter_status"))
+    alive = AliveTracker(session, ks, rejects)
     try:
         for a in agents:
             a.set_state("waiting")

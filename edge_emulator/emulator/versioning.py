@@ -198,8 +198,9 @@ class VersionManager:
         return self.sha.get(s) if s is not None else None
 
     def known(self, version: int) -> bool:
-        with self._lock:
-            return version in self.states
+        """Whether ``version``'s weights are here (no lock: one dict lookup is atomic; the
+        server asks once per received view)."""
+        return version in self.states
 
     # -- switching ---------------------------------------------------------------------------
     def advance(self, frame: int) -> int | None:

@@ -218,9 +218,37 @@ class ServerCore:
         True when this view completed its frame: the frame waits in ``ready`` for
         :meth:`take_ready` (the caller decodes it on its own thread, at once) or :meth:`collect`.
         No other thread is woken: a wake-up per frame cost more CPU than the whole decode."""
-        t_recv = time.time() if t_recv is None else t_recv
+        m, power = self._check(payload, key_device)
+        with self._cond:
+            return self._file_locked(m, power, time.time() if t_recv is None else t_recv)
+
+    def on_features_many(self, items) -> int:
+        """File a burst of views, ``(payload, key_device, t_recv)`` each, under one lock; every
+        refusal is counted in ``rejects`` by reason (the first of each logged). Returns how many
+        frames the burst completed (they wait in ``ready``)."""
+        checked = []
+        for payload, key_device, t_recv in items:
+            try:
+                checked.append((*self._check(payload, key_device), t_recv))
+            except WireError as e:
+                self._refused(e)
+        done = 0
+        with self._cond:
+            for m, power, t_recv in checked:
+                try:
+                    done += self._file_locked(m, power, t_recv)
+                except WireError as e:
+                    self._refused(e)
+        return done
+
+    def _refused(self, e: WireError) -> None:
+        if self.rejects.inc(e.reason) == 1:
+            log.warning("features refused (%s): %s", e.reason, e)
+
+    def _check(self, payload: Any, key_device: int | None):
+        """The checks that need no lock: (message, received power) or WireError."""
         m = self._wire.decode(payload)
-        k, frame, version, z = m.device, m.frame, m.version, m.z
+        k, z = m.device, m.z
         if not 0 <= k < self.K:
             raise WireError("unknown_device", f"device {k} is not one of the {self.K} devices")
         if key_device is not None and key_device != k:
@@ -228,29 +256,33 @@ class ServerCore:
         power = float(np.dot(z, z))  # one pass: the received power, and NaN / inf anywhere in z
         if not (math.isfinite(power) and math.isfinite(m.t_capture) and math.isfinite(m.t_send)):
             raise WireError("non_finite", "z or a timestamp is NaN / inf")
-        if frame < 0:
-            raise WireError("implausible_frame", f"negative frame id {frame}")
-        if not self.vm.known(version):
-            raise WireError("unknown_version", f"model version {version} is unknown here")
-        with self._cond:
-            if self.window is not None:
-                self.window.check(frame, t_recv)
-            elif self.require_clock:
-                raise WireError("no_clock", "no frame clock yet (no --fps/--t0, no majority of device statuses)")
-            if self._is_late(frame):
-                self.counters["late_views"] += 1
-                return False
-            s = self.open.get(frame)
-            if s is None:
-                s = self._open_slot(frame, t_recv)
-            if s.mask >> k & 1:
-                raise WireError("duplicate_view", f"frame {frame} already has device {k}'s view")
-            self._file(s, k, m, t_recv)
-            if self.snr is not None and not self.snr.add(k, power / self.a_out):
-                self.counters["snr_outliers"] += 1
-            if self._complete(s):
-                self.ready.append(frame)
-                return True
+        if m.frame < 0:
+            raise WireError("implausible_frame", f"negative frame id {m.frame}")
+        if not self.vm.known(m.version):
+            raise WireError("unknown_version", f"model version {m.version} is unknown here")
+        return m, power
+
+    def _file_locked(self, m, power: float, t_recv: float) -> bool:
+        """File a checked view (the lock held); True when it completed its frame."""
+        frame, k = m.frame, m.device
+        if self.window is not None:
+            self.window.check(frame, t_recv)
+        elif self.require_clock:
+            raise WireError("no_clock", "no frame clock yet (no --fps/--t0, no majority of device statuses)")
+        if self._is_late(frame):
+            self.counters["late_views"] += 1
+            return False
+        s = self.open.get(frame)
+        if s is None:
+            s = self._open_slot(frame, t_recv)
+        elif s.mask >> k & 1:
+            raise WireError("duplicate_view", f"frame {frame} already has device {k}'s view")
+        self._file(s, k, m, t_recv)
+        if self.snr is not None and not self.snr.add(k, power / self.a_out):
+            self.counters["snr_outliers"] += 1
+        if s.n > 0 and s.mask & self._expect == self._expect:  # _complete, inline: every view that is due
+            self.ready.append(frame)
+            return True
         return False
 
     def _is_late(self, frame: int) -> bool:
@@ -279,10 +311,12 @@ class ServerCore:
         elif m.version != s.v0:
             s.mixed = True
         s.n += 1
-        s.t_capture = min(s.t_capture, m.t_capture)
-        s.transport = max(s.transport, t_recv - m.t_send)
+        if m.t_capture < s.t_capture:
+            s.t_capture = m.t_capture
+        if t_recv - m.t_send > s.transport:
+            s.transport = t_recv - m.t_send
         if m.label is not None and s.label is None:
-            s.label = int(m.label)
+            s.label = m.label
         self.counters["views"] += 1
         if self.max_frame is None or m.frame > self.max_frame:
             self.max_frame = m.frame

@@ -57,29 +57,29 @@ FEATURES_QUEUE = 4096  # features received and not yet filed; when full, zenoh h
 MAX_BATCH = 512  # views filed before the frames they completed are decoded
 
 
-def receive_features(sub, file_view, core, publish) -> None:
+def receive_features(sub, core, device_of, publish, rejects) -> None:
     """The features' own thread: take what has arrived (blocking only when nothing has), file
-    each view, then decode every frame those views completed in one batch and publish.
+    the burst under one lock, then decode every frame it completed in one batch and publish.
 
     Pulling from a FIFO channel instead of a per-sample callback costs no GIL hand-off per
     message, and a burst of views is decoded with one matrix product, while a lone frame is
-    decoded as soon as its last view is in (no tick to wait for)."""
+    decoded as soon as its last view is in (no tick to wait for). Nothing raised here stops
+    the thread: refusals are counted by reason, anything else as ``callback_error:<Type>``."""
     while True:
         try:
-            sample = sub.recv()
+            batch = [sub.recv()]
+            while len(batch) < MAX_BATCH and (nxt := sub.try_recv()) is not None:
+                batch.append(nxt)
         except zenoh.ZError:  # undeclared: the server is stopping
             return
-        for _ in range(MAX_BATCH):
-            file_view(sample)  # refusals are counted by reason, never raised
-            try:
-                sample = sub.try_recv()
-            except zenoh.ZError:
-                sample = None
-            if sample is None:
-                break
-        else:
-            file_view(sample)
-        publish(core.decode(core.take_ready()))
+        t_recv = time.time()
+        try:
+            items = [(smp.payload, k, t_recv) for smp in batch if (k := device_of(smp)) is not None]
+            if core.on_features_many(items):
+                publish(core.decode(core.take_ready()))
+        except Exception as e:  # noqa: BLE001 - a bug must not silence the server
+            if rejects.inc(f"callback_error:{type(e).__name__}") == 1:
+                log.exception("features thread: %s", e)
 
 
 def run_server(o: ServerOptions) -> dict[str, Any]:
@@ -148,15 +148,19 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
             if switched:
                 rt.request_status()  # the switch, confirmed at once
 
-        def on_features(sample) -> None:
+        def device_of(sample) -> int | None:
             key = str(sample.key_expr)
             k = feature_keys.get(key)
-            core.on_features(sample.payload, device_index(key) if k is None else k)
+            if k is None:
+                try:
+                    k = device_index(key)
+                except ValueError:
+                    rt.rejects.inc("bad_key")
+            return k
 
         sub_features = session.declare_subscriber(ks.features_all(), zenoh.handlers.FifoChannel(FEATURES_QUEUE))
         receiver = threading.Thread(target=receive_features, name="features", daemon=True,
-                                    args=(sub_features, safe_callback(on_features, rt.rejects, name="features"),
-                                          core, publish))
+                                    args=(sub_features, core, device_of, publish, rt.rejects))
         receiver.start()
         subs = [session.declare_subscriber(ks.rollout_server_all(), safe_callback(on_bundle, rt.rejects, name="bundle")),
                 session.declare_subscriber(ks.rollout_commit(), safe_callback(on_commit, rt.rejects, name="commit")),
