@@ -61,15 +61,23 @@ def ckpt(builtin_small, tmp_path_factory) -> Path:
 
 
 # --------------------------------------------------------------------------- up, end to end
-def test_up_end_to_end(ckpt, builtin_small, tmp_path):
+@pytest.mark.parametrize("replay", [False, True], ids=["cameras", "replayed"])
+def test_up_end_to_end(ckpt, builtin_small, tmp_path, replay):
+    """Four camera processes, or four replayed devices in two processes (edge-emu device --replay):
+    the same run, the same report."""
     from edge_emulator.emulator.up import UpOptions, run_up
 
     out = tmp_path / "up"
     lines: list[str] = []
     r = run_up(UpOptions(devices=4, checkpoint=ckpt, data=str(builtin_small), target="render", fps=4.0,
                          duration=150.0, adapt_after=30, after_redeploy=12.0, link_snr=TARGET_SNR,
-                         adapt_epochs=20, finetune_epochs=10, out=out, live=False, startup_timeout=240),
+                         adapt_epochs=20, finetune_epochs=10, out=out, live=False, startup_timeout=240,
+                         replay=replay, replay_procs=2 if replay else None),
                say=lines.append)
+    assert r["replay"] is replay and r["device_processes"] == (2 if replay else 4)
+    stages = r["stage_latency_ms"]  # where a frame's time goes, per stage (a replayed device has no camera)
+    assert set(stages) == ({"compressor", "transport", "server"} | (set() if replay else {"capture", "backbone"}))
+    assert all(0 <= v["p50"] <= v["p99"] for v in stages.values()), stages
     assert Path(r["report_path"]).is_file()
     on_disk = json.loads(Path(r["report_path"]).read_text())
     for field in ("devices", "frames_sent", "frames_decoded", "frames_incomplete", "frames_lost",

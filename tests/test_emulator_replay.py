@@ -311,7 +311,7 @@ def test_clock_skew_is_measured_from_frame_ids_warned_and_sizes_the_switch_margi
     try:
         now = time.time()
         plain = core.switch_frame(0.5, now=now)
-        assert plain == clock.frame_at(now) + 1 + 5  # no skew known: the configured 0.5 s
+        assert plain == clock.frame_at(now + 0.5) + 1  # no skew known: the first frame due after 0.5 s
         with caplog.at_level(logging.WARNING, logger="edge_emulator.adapter.core"):
             for k in range(3):  # in step: their last frame is a little behind the adapter's clock
                 core.on_status(status("device", str(k), frame=clock.frame_at(now) - 1), "device", str(k), now=now)
@@ -332,6 +332,36 @@ def test_clock_skew_is_measured_from_frame_ids_warned_and_sizes_the_switch_margi
         # and it is bounded: a party claiming a 25 s lead cannot push the switch beyond 10 s
         core.on_status(status("device", "2", frame=clock.frame_at(now + 25.0)), "device", "2", now=now)
         assert core.switch_frame(0.5, now=now) <= clock.frame_at(now) + 1 + 100
+    finally:
+        core.close()
+
+
+def test_switch_margin_is_sized_from_the_measured_transport_latency(tmp_path, base_system):
+    """Without --margin the commit names the first frame due more than 4 x the transport p99 the
+    edge server reports (at least 0.1 s; 0.5 s until it has reported one)."""
+    from edge_emulator.adapter.core import DEFAULT_MARGIN_S, MIN_MARGIN_S, PROPAGATION_SAFETY
+    from edge_emulator.emulator.common import FrameClock
+
+    clock = FrameClock(fps=25.0, t0=time.time() - 1000.0)
+    core = make_adapter(tmp_path / "adapter", base_system, clock=clock, frame_window_s=60.0)
+    try:
+        now = time.time()
+        assert core.propagation_margin() == DEFAULT_MARGIN_S
+        assert core.switch_frame(None, now=now) == clock.frame_at(now + DEFAULT_MARGIN_S) + 1
+
+        def server_reports(p99_ms):
+            core.on_status(status("server", "0", info={"transport_ms": {"n": 100, "p50": 1.0, "p99": p99_ms}}),
+                           "server", "0", now=now)
+
+        server_reports(60.0)
+        assert core.propagation_margin() == pytest.approx(PROPAGATION_SAFETY * 0.060)
+        assert core.switch_frame(None, now=now) == clock.frame_at(now + PROPAGATION_SAFETY * 0.060) + 1
+        server_reports(2.0)  # a fast loopback: the floor
+        assert core.propagation_margin() == MIN_MARGIN_S
+        assert clock.time_of(core.switch_frame(None, now=now)) > now + MIN_MARGIN_S
+        server_reports(1e9)  # an absurd report changes nothing
+        assert core.propagation_margin() == MIN_MARGIN_S
+        assert core.switch_frame(0.5, now=now) == clock.frame_at(now + 0.5) + 1  # --margin given: used as is
     finally:
         core.close()
 

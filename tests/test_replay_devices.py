@@ -52,6 +52,7 @@ def test_parse_ids():
         with pytest.raises(ConfigError):
             parse_ids(*bad)
     assert per_id_path(Path("s/dev.json"), 5, False) == Path("s/dev.json")
+    assert per_id_path(Path("s/dev-{k}.json"), 5, False) == Path("s/dev-5.json")
     assert per_id_path(Path("s/dev.json"), 5, True) == Path("s/dev-5.json")
     assert per_id_path(Path("s/dev-{k}.json"), 5, True) == Path("s/dev-5.json")
 

@@ -17,9 +17,11 @@
   one of the bundle the adapter signed for that party (``ack_sha_mismatch``). The switch frame of
   a commit comes from the adapter's own frame clock (given, or adopted from a strict majority
   of the devices, :class:`~edge_emulator.emulator.clock.ClockVote`), never from a single report;
-* measures how far each party's clock runs ahead of its own from the frame ids in their status
-  messages (:meth:`AdapterCore.clock_offsets`), warns above ``skew_warn_s`` and adds the largest
-  lead to the switch margin (at most ``MAX_MARGIN_S``);
+* sizes the switch margin from measurements: a commit names the first frame due more than
+  ``PROPAGATION_SAFETY`` x the transport latency p99 the edge server reports (at least
+  ``MIN_MARGIN_S``) ahead, plus the largest lead of a party's clock, which it measures from the
+  frame ids in their status messages (:meth:`AdapterCore.clock_offsets`), warning above
+  ``skew_warn_s``; at most ``MAX_MARGIN_S`` in all;
 * bounds the step-2 SNR: every estimate of the edge server is clamped into ``SNR_RANGE_DB`` and
   the SNR used is, per device, the median of the last ``SNR_HISTORY`` estimates;
 * holds the labeled source feature cache (the checkpoint's source domain through
@@ -66,6 +68,9 @@ log = logging.getLogger(__name__)
 MAX_STATUSES = 64  # non-device parties whose last status the adapter keeps (the oldest report goes first)
 SKEW_WARN_S = 0.25  # a party whose frame ids run this far ahead of the adapter's clock is warned about
 MAX_MARGIN_S = 10.0  # the switch margin never grows beyond this (a party further ahead switches late)
+DEFAULT_MARGIN_S = 0.5  # the switch margin until the edge server has measured the transport latency
+MIN_MARGIN_S = 0.1  # never less (scheduling jitter of the parties' processes)
+PROPAGATION_SAFETY = 4.0  # x the measured transport p99
 SNR_RANGE_DB = (-20.0, 40.0)  # an SNR estimate is clamped into this range
 SNR_HISTORY = 15  # the step-2 SNR is the median of the last estimates per device (one spike is ignored)
 
@@ -126,6 +131,7 @@ class AdapterCore:
         self.statuses: dict[tuple[str, str], dict] = {}
         self.skew_warn_s = float(skew_warn_s)
         self._leads: dict[str, deque] = {}  # party -> recent (frame time - receive time) samples
+        self._transport_p99_s: float | None = None  # the edge server's measured transport latency p99
         self._warned_skew: set[str] = set()
         self._snr_hist: deque = deque(maxlen=SNR_HISTORY)
         self.snr_est: list[float] | None = None
@@ -248,6 +254,10 @@ class AdapterCore:
                 if msg["frame"] > cur + win.window_frames:
                     raise WireError("implausible_frame", f"{key_role}/{key_id} reports frame {msg['frame']}, "
                                     f"the clock is at {cur}")
+        if key_role == "server":  # the transport latency it measures sizes the switch margin
+            p99 = ((msg.get("info") or {}).get("transport_ms") or {}).get("p99")
+            if isinstance(p99, (int, float)) and math.isfinite(p99) and 0 <= p99 <= 1000 * MAX_MARGIN_S:
+                self._transport_p99_s = p99 / 1000.0
         party = self._party(key_role, key_id)
         if party is not None and msg.get("frame") is not None and win is not None:
             self._note_lead(party, win.clock.time_of(msg["frame"]) - now)
@@ -281,18 +291,26 @@ class AdapterCore:
                 last = max(last or 0.0, t)
         return True, last
 
-    def switch_frame(self, margin_s: float, now: float | None = None) -> int | None:
-        """The commit's switch frame: ``margin_s`` seconds (and at least 2 frames) ahead of the
-        adapter's frame clock, plus the largest lead of a party's clock (:meth:`clock_offsets`),
-        at most ``MAX_MARGIN_S`` in all; None while the adapter has no clock."""
+    def propagation_margin(self) -> float:
+        """How far ahead a commit must name its switch frame for every party to hold it in time:
+        ``PROPAGATION_SAFETY`` x the p99 of the transport latency the edge server measures (device
+        publish -> server receive, the path a commit takes too), at least ``MIN_MARGIN_S``;
+        ``DEFAULT_MARGIN_S`` until the server has reported one."""
+        p99 = self._transport_p99_s
+        return DEFAULT_MARGIN_S if p99 is None else max(MIN_MARGIN_S, PROPAGATION_SAFETY * p99)
+
+    def switch_frame(self, margin_s: float | None = None, now: float | None = None) -> int | None:
+        """The commit's switch frame: the first frame due more than ``margin_s`` seconds from now
+        (None: :meth:`propagation_margin`) plus the largest lead of a party's clock
+        (:meth:`clock_offsets`), at most ``MAX_MARGIN_S`` in all; None while the adapter has no clock."""
         win = self.clock()
         if win is None:
             return None
         now = time.time() if now is None else now
-        fps = win.clock.fps
+        base = self.propagation_margin() if margin_s is None else margin_s
         lead = max([0.0, *self.clock_offsets().values()])
-        margin = min(margin_s + lead, max(margin_s, MAX_MARGIN_S))
-        return win.now_frame(now) + 1 + int(math.ceil(max(2.0, margin * fps)))
+        margin = min(base + lead, max(base, MAX_MARGIN_S))
+        return win.now_frame(now + margin) + 1
 
     def _note_lead(self, party: str, lead: float) -> None:
         """One sample of how far ``party``'s frame ids run ahead of the adapter's clock: its last

@@ -52,7 +52,7 @@ class AdapterOptions:
     finetune_epochs: int | None = None
     batch_size: int = SERVICE_BATCH_SIZE
     seed: int = 0
-    margin_s: float = 0.5
+    margin_s: float | None = None  # None: sized from the measured transport latency (AdapterCore.propagation_margin)
     ack_timeout_s: float = 60.0
     fps: float | None = None  # the shared frame clock (with t0); None: adopted from the devices
     t0: float | None = None

@@ -138,7 +138,7 @@ def device(
     domain: Optional[str] = typer.Option(None, "--domain", help="Target domain to replay (default: one that is not the source)"),
     fps: float = typer.Option(4.0, "--fps", help="Frames per second"),
     t0: float = typer.Option(0.0, "--t0", help="Unix time of frame 0 (all devices must agree)"),
-    link_snr: Optional[float] = typer.Option(None, "--link-snr", help="SNR (dB) this device's link runs at; default: the checkpoint's"),
+    link_snr: LinkSnrOpt = None,
     offer_every: int = typer.Option(1, "--offer-every", help="Offer the backbone features of every N-th frame (0: never)"),
     max_per_class: Optional[int] = typer.Option(None, "--max-per-class", help="Replay only the first N images of each class"),
     builtin_per_class: int = typer.Option(60, "--builtin-per-class", hidden=True),
@@ -204,7 +204,7 @@ def adapter(
     finetune_epochs: FinetuneEpochsOpt = None,
     batch_size: int = typer.Option(SERVICE_BATCH_SIZE, "--batch-size", help="n_b of the service's DASEIN (it adapts on tens of samples: 16, not the dsan preset's 32)"),
     seed: int = typer.Option(0, "--seed"),
-    margin: float = typer.Option(0.5, "--margin", help="Commit the switch this many seconds (and at least 2 frames) ahead of the devices"),
+    margin: Optional[float] = typer.Option(None, "--margin", help="Commit the switch this many seconds ahead of the devices (plus their measured clock lead); default: 4 x the transport p99 the server measures, at least 0.1 s, 0.5 s until measured"),
     ack_timeout: float = typer.Option(60.0, "--ack-timeout", help="Fail a rollout that a party does not acknowledge within this many seconds"),
     fps: Optional[float] = typer.Option(None, "--fps", help=CLOCK_FPS_HELP),
     t0: Optional[float] = typer.Option(None, "--t0", help=CLOCK_T0_HELP),
@@ -249,6 +249,9 @@ def print_report(r: dict) -> None:
         f"v{v['version']} ({v['frames']} frames" + (f", from frame {v['switch_frame']}" if v.get("switch_frame") is not None else "") + ")"
         for v in r["versions"])})
     rows.append({"metric": "rejected_messages", "value": r["rejected_messages"]["total"]})
+    if r.get("stage_latency_ms"):
+        rows.append({"metric": "stage latency p50/p99 (ms)", "value": ", ".join(
+            f"{st} {v['p50']:.2f}/{v['p99']:.2f}" for st, v in r["stage_latency_ms"].items())})
     rows.append({"metric": "link SNR set / estimated (dB)", "value": " ".join(f"{s:g}" for s in r["link_snr_db"]) + " / " + (
         " ".join("-" if s is None else f"{s:.2f}" for s in r["snr_estimate_db"]) if r.get("snr_estimate_db") else "-")})
     print_table(f"edge-emu up: {r['backbone']}, {r['source_domain']} -> {r['target_domain']}", rows)
@@ -290,6 +293,8 @@ def up(
     dashboard: bool = typer.Option(False, "--dashboard", help="Serve a live web page of the run (on 127.0.0.1 unless --dashboard-host)"),
     dashboard_host: DashboardHostOpt = "127.0.0.1",
     dashboard_port: DashboardPortOpt = DEFAULT_DASHBOARD_PORT,
+    replay: bool = typer.Option(False, "--replay", help="Replayed devices: cached backbone features, many device ids per process (for large K)"),
+    replay_procs: Optional[int] = typer.Option(None, "--replay-procs", help="With --replay: processes hosting the K devices (default: one per 32)"),
     seed: int = typer.Option(0, "--seed"),
     verbose: VerboseOpt = False,
 ) -> None:
@@ -303,7 +308,8 @@ def up(
                      snr_target=snr_target, after_redeploy=after_redeploy, backbone=backbone, weights=weights,
                      source_epochs=source_epochs, snr_source=snr_source, max_per_class=max_per_class,
                      builtin_per_class=builtin_per_class, adapt_epochs=adapt_epochs, finetune_epochs=finetune_epochs,
-                     deadline_ms=deadline_ms, port=port, system=system, live=live, seed=seed, verbose=verbose)
+                     deadline_ms=deadline_ms, port=port, system=system, live=live, seed=seed, verbose=verbose,
+                     replay=replay, replay_procs=replay_procs)
     check_options(opts)  # before the dashboard and any training
     say = lambda s: console.print(s, highlight=False)  # noqa: E731
     try:

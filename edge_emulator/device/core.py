@@ -28,6 +28,7 @@ import torch
 from ..models import EdgeInferenceSystem
 from ..models.extractor import preprocess
 from ..transport import device_party, encode
+from ..emulator.stages import DEVICE_STAGES, StageTimes
 from ..emulator.versioning import VersionManager, base_digest
 
 log = logging.getLogger(__name__)
@@ -76,6 +77,7 @@ class DeviceCore:
         self.frames = 0
         self.offers = 0
         self.last_frame: int | None = None
+        self.stages = StageTimes(DEVICE_STAGES)  # where a frame's time goes on this device
 
     def _load(self, version: int, state: dict) -> None:
         self.compressor.load_state_dict({n[len("compressor."):]: t for n, t in state.items()
@@ -86,16 +88,21 @@ class DeviceCore:
     @torch.inference_mode()
     def encode_view(self, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """uint8 [3, v, v] view -> (f [a_in], z_hat [a_out]) with the active compressor."""
+        t = time.perf_counter()
         f = self.extractor(preprocess(view.unsqueeze(0)))[0]  # [a_in]
+        self.stages.add("backbone", time.perf_counter() - t)
         return f, self.encode_feature(f)
 
     @torch.inference_mode()
     def encode_feature(self, f: torch.Tensor) -> torch.Tensor:
         """Backbone feature f [a_in] -> channel output z_hat [a_out] (active compressor, own link)."""
+        t = time.perf_counter()
         f = f.float().unsqueeze(0)
         fn = (f - self.mean) / self.std if self.norm else f
         z = self.compressor(fn)  # [1, a_out], unit power (tanh-bounded for digital)
-        return self.link(z.unsqueeze(1), generator=self.noise)[0, 0]  # the one-device link expects [B, 1, a]
+        z_hat = self.link(z.unsqueeze(1), generator=self.noise)[0, 0]  # the one-device link expects [B, 1, a]
+        self.stages.add("compressor", time.perf_counter() - t)
+        return z_hat
 
     def process(self, frame: int, view: torch.Tensor, label: int | None = None,
                 t_capture: float | None = None) -> tuple[bytes, bytes | None]:

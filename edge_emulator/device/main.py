@@ -51,7 +51,7 @@ class DeviceOptions:
     builtin_per_class: int = 60
     fps: float = 5.0
     t0: float = 0.0
-    snr: float | None = None
+    snr: float | str | None = None  # the link SNR (dB): one for all hosted ids or one per id; None: the checkpoint's
     offer_every: int = 1
     seed: int = 0
     parent_pid: int | None = None
@@ -103,12 +103,12 @@ def parse_ids(ids: str | None, index: int | None, replay: bool) -> list[int]:
 
 def per_id_path(path: Path | None, k: int, many: bool) -> Path | None:
     """``path`` for device k: as given for one id; ``{k}`` filled in, or ``-<k>`` before the suffix."""
-    if path is None or not many:
-        return path
+    if path is None:
+        return None
     p = Path(path)
     if "{k}" in p.name:
         return p.with_name(p.name.replace("{k}", str(k)))
-    return p.with_name(f"{p.stem}-{k}{p.suffix}")
+    return p.with_name(f"{p.stem}-{k}{p.suffix}") if many else p
 
 
 class ViewSource:
@@ -121,6 +121,7 @@ class ViewSource:
 
     def envelopes(self, core, frame: int, t_capture: float) -> tuple[bytes, bytes | None] | None:
         view, label = self.stream.view(frame, core.k)
+        core.stages.add("capture", time.time() - t_capture)
         return None if view is None else core.process(frame, view, label, t_capture)
 
 
@@ -162,13 +163,13 @@ class DeviceAgent:
     subscriptions and poller, its status on ``status/device/<k>`` and its liveliness token."""
 
     def __init__(self, session, ks: KeySpace, system, k: int, key: bytes, o: DeviceOptions, domain: str,
-                 many: bool, backbone: bool) -> None:
+                 many: bool, backbone: bool, snr_db: float | None) -> None:
         from .core import DeviceCore
 
         self.k, self.ks = k, ks
         self.rt = ProcessRuntime("device", str(k), ks, stats_path=per_id_path(o.stats, k, many))
         # refusals are counted in this device's own status
-        self.core = core = DeviceCore(system, k, key=key, rejects=self.rt.rejects, snr_db=o.snr,
+        self.core = core = DeviceCore(system, k, key=key, rejects=self.rt.rejects, snr_db=snr_db,
                                       offer_every=o.offer_every, seed=o.seed, system_id=o.system,
                                       state_path=per_id_path(o.state_file, k, many), backbone=backbone)
         self.counters = {"frames_sent": 0, "offers_sent": 0, "skipped": 0, "unreadable": 0}
@@ -206,7 +207,7 @@ class DeviceAgent:
     def stats(self) -> dict[str, Any]:
         return {"device": self.k, "domain": self.domain, "fps": self.fps, "snr_db": self.core.snr_db, **self.counters,
                 "sent_ranges": self.sent.to_list(), "version": self.core.vm.active, "versions": self.core.vm.history,
-                "state": self.state}
+                "state": self.state, "stage_ms": self.core.stages.summary()}
 
     def set_state(self, state: str) -> None:
         self.state = state
@@ -238,6 +239,7 @@ class DeviceAgent:
 
 def run_device(o: DeviceOptions) -> dict[str, Any]:
     from ..checkpoint import load_checkpoint
+    from ..config import parse_snr
     from ..pipeline import open_dataset
     from ..emulator.stream import TargetStream
 
@@ -257,6 +259,7 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
     if list(folder.classes) != list(system.cfg.classes):
         raise ValueError(f"the stream's classes {folder.classes} differ from the checkpoint's {system.cfg.classes}")
     domain = o.domain or default_target(folder, meta.get("source"))
+    snrs = [None] * len(ids) if o.snr is None else parse_snr(o.snr, len(ids))
     if o.replay:
         source = feature_source(system, meta, folder, domain, o)
     else:
@@ -265,8 +268,8 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
     session = host.open(ZenohConfig(connect=o.connect), status=False)
     agents: list[DeviceAgent] = []
     try:
-        for k in ids:
-            agents.append(DeviceAgent(session, ks, system, k, key, o, domain, len(ids) > 1, source.backbone))
+        for k, snr in zip(ids, snrs):
+            agents.append(DeviceAgent(session, ks, system, k, key, o, domain, len(ids) > 1, source.backbone, snr))
         stream_frames(session, ks, host, agents, source, o, K)
     finally:
         for a in agents:

@@ -45,7 +45,9 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
     held = f" ({_pct(sm.get('source_accuracy'))} on held-out {src} images)" if sm.get("source_accuracy") is not None else ""
     lines.append(f"1. A source model ({r.get('backbone')}) learned the classes from labeled '{src}' images at "
                  f"{src_snr_s}{held}.")
-    lines.append(f"2. {K} camera processes streamed '{tgt}', a domain it was not trained on, over noisier links "
+    who = (f"{K} replayed devices ({r['device_processes']} processes)" if r.get("replay") else
+           f"{K} camera processes")
+    lines.append(f"2. {who} streamed '{tgt}', a domain it was not trained on, over noisier links "
                  f"({links} dB): {_pct(r.get('accuracy_before'))} correct before adaptation "
                  f"(version 0, {v0['frames'] if v0 else 0} frames).")
     gain = adaptation_gain_points(r)

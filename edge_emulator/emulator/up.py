@@ -27,6 +27,7 @@ from typing import Any
 from ..config import DEFAULT_ADAPT_AFTER, DEFAULT_SNR_SOURCE, TrainConfig
 from ..transport import KeySpace, ZenohConfig, free_port, open_session
 from .common import FrameRanges, write_json_atomic
+from .stages import merge as merge_stages
 from .procs import Child, child_env, write_key_file, wait_port
 
 log = logging.getLogger(__name__)
@@ -73,6 +74,9 @@ class UpOptions:
     seed: int = 0
     verbose: bool = False
     extra_device_args: list[str] = field(default_factory=list)
+    # replayed devices (edge-emu device --replay): cached backbone features, many ids per process
+    replay: bool = False
+    replay_procs: int | None = None  # processes that host the K devices (None: one per 32 devices)
 
 
 def demo_options(out: Path, duration: float = 150.0, **overrides) -> UpOptions:
@@ -110,6 +114,28 @@ def _train_source(o: UpOptions, out: Path, say, snr_source: list[float]) -> Path
     return out
 
 
+def _device_groups(K: int, o: UpOptions) -> list[list[int]]:
+    """The device ids of each device process: one each (cameras), or contiguous ranges (replay)."""
+    if not o.replay:
+        return [[k] for k in range(K)]
+    n = o.replay_procs or max(1, -(-K // 32))
+    n = max(1, min(n, K))
+    return [list(range(K))[i * K // n:(i + 1) * K // n] for i in range(n)]
+
+
+def _replay_cache(ckpt: Path, o: UpOptions, max_per_class: int | None) -> None:
+    """The target stream's backbone features in the user's cache, before the replay processes start."""
+    from ..checkpoint import load_checkpoint
+    from ..device.main import default_target
+    from ..pipeline import Extractor, domain_features, open_dataset
+
+    system, meta = load_checkpoint(ckpt, with_extractor=True)
+    folder = open_dataset(o.data if o.data is not None else meta.get("data"), per_class=o.builtin_per_class)
+    domain = o.target or default_target(folder, meta.get("source"))
+    ex = Extractor(system.extractor, system.cfg.backbone, system.cfg.weights, meta.get("weights_identity", ""))
+    domain_features(folder, [domain], ex, system.cfg, max_per_class=max_per_class)
+
+
 def check_options(o: UpOptions) -> dict[str, list[float] | None]:
     """Every option, checked before any work (no source model is trained for a run that would fail);
     returns the parsed SNRs (link_snr, snr_target, snr_source; None: not given)."""
@@ -123,6 +149,8 @@ def check_options(o: UpOptions) -> dict[str, list[float] | None]:
             raise ConfigError(f"{name} must be > 0, got {v}")
     if o.adapt_after < 1:
         raise ConfigError(f"--adapt-after must be >= 1, got {o.adapt_after}")
+    if o.replay_procs is not None and not (o.replay and o.replay_procs >= 1):
+        raise ConfigError("--replay-procs needs --replay and must be >= 1")
     snrs = {name: parse_snr(getattr(o, name), o.devices) if getattr(o, name) else None
             for name in ("link_snr", "snr_target", "snr_source")}
     AdaptConfig.from_preset(DEFAULT_PRESET, epochs=o.adapt_epochs, finetune_epochs=o.finetune_epochs).validate()
@@ -232,18 +260,24 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
         if snr_target:
             ad_args += ["--snr-target", ",".join(f"{s:g}" for s in snr_target)]
         spawn("adapter", ad_args)
-        for k in range(K):
-            args = ["device", "--checkpoint", str(ckpt), "--index", str(k), "--fps", str(o.fps), "--t0", str(t0),
-                    "--link-snr", f"{link_snr[k]:g}", "--offer-every", str(o.offer_every), "--seed", str(o.seed),
-                    "--stats", str(stats_dir / f"device-{k}.json"), "--state-file", str(party_dir / f"device-{k}.json"),
-                    *data_args, *common]
+        if o.replay:
+            say(f"replayed devices: the target stream's backbone features for {K} views ...")
+            _replay_cache(ckpt, o, mpc)  # extracted once here, not by every replay process
+        for ids in _device_groups(K, o):
+            a, b = ids[0], ids[-1]
+            who = ["--index", str(a)] if not o.replay else ["--replay", "--ids", f"{a}-{b}"]
+            name = "{k}" if o.replay else str(a)
+            args = ["device", "--checkpoint", str(ckpt), *who, "--fps", str(o.fps), "--t0", str(t0),
+                    "--link-snr", ",".join(f"{link_snr[k]:g}" for k in ids), "--offer-every", str(o.offer_every),
+                    "--seed", str(o.seed), "--stats", str(stats_dir / f"device-{name}.json"),
+                    "--state-file", str(party_dir / f"device-{name}.json"), *data_args, *common]
             if o.target:
                 args += ["--domain", o.target]
             if mpc:
                 args += ["--max-per-class", str(mpc)]
             if o.data is None:
                 args += ["--builtin-per-class", str(o.builtin_per_class)]
-            spawn(f"device-{k}", args + list(o.extra_device_args))
+            spawn(f"device-{a}" if a == b else f"device-{a}-{b}", args + list(o.extra_device_args))
 
         say(f"started router ({ep}), server, adapter and {K} devices; waiting for them to come up ...")
         t_wait = time.monotonic()
@@ -392,6 +426,8 @@ def _report(o: UpOptions, ckpt: Path, meta: dict, monitor, stats_dir: Path, K: i
     server_mism = (server.get("counters") or {}).get("mismatched", 0)
     return {
         "devices": K,
+        "replay": o.replay,
+        "device_processes": len(_device_groups(K, o)),
         "frames_sent": {str(k): dev[k].get("frames_sent", 0) for k in range(K)},
         "frames_decoded": summ["frames_decoded"],
         "frames_incomplete": summ["frames_incomplete"],
@@ -407,6 +443,8 @@ def _report(o: UpOptions, ckpt: Path, meta: dict, monitor, stats_dir: Path, K: i
         "latency_ms_p99": summ["latency_ms_p99"],
         "transport_ms_p50": summ["transport_ms_p50"],
         "transport_ms_p99": summ["transport_ms_p99"],
+        # where a frame's time goes: p50 the median over parties, p99 the worst party (emulator/stages.py)
+        "stage_latency_ms": merge_stages([dev[k].get("stage_ms") for k in range(K)] + [server.get("stage_ms")]),
         "throughput_fps": summ["throughput_fps"],
         "rejected_messages": {"total": sum(sum(v.values()) for v in rejected.values()), "by_process": rejected},
         "frames_skipped": {str(k): dev[k].get("skipped", 0) for k in range(K)},

@@ -52,6 +52,7 @@ import numpy as np
 
 from ..config import SystemConfig
 from ..emulator.clock import ClockVote, FrameWindow
+from ..emulator.stages import SERVER_STAGES, StageTimes
 from ..emulator.common import FrameClock
 from ..emulator.versioning import VersionManager
 from ..transport import WireError, decode
@@ -74,10 +75,11 @@ def decoder_arrays(state: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
 class Slot:
     """One open frame: the K views so far, as a bit mask of the devices that delivered."""
 
-    __slots__ = ("frame", "z", "mask", "versions", "v0", "mixed", "t_first", "t_capture", "transport", "label", "n")
+    __slots__ = ("frame", "z", "mask", "versions", "v0", "mixed", "t_first", "t_last", "t_capture", "transport", "label",
+                 "n")
 
     def __init__(self, frame: int, K: int, a_out: int, t_first: float) -> None:
-        self.frame, self.t_first = frame, t_first
+        self.frame, self.t_first, self.t_last = frame, t_first, t_first
         self.z = np.zeros((K, a_out), np.float32)
         self.mask = 0  # bit k: device k's view is here
         self.versions: list = [None] * K
@@ -157,6 +159,7 @@ class ServerCore:
         self.snr = SnrEstimator(self.K, snr_window) if cfg.channel == "analog" else None
         self._cond = threading.Condition()
         self._decode_lock = threading.Lock()  # decode runs on the views' threads and the main loop
+        self.stages = StageTimes(SERVER_STAGES)  # transport (publish -> receive), server (last view -> decoded)
         self.open: "OrderedDict[int, Slot]" = OrderedDict()
         self.ready: deque[int] = deque()
         self.alive: set[int] = set()
@@ -311,6 +314,7 @@ class ServerCore:
         elif m.version != s.v0:
             s.mixed = True
         s.n += 1
+        s.t_last = t_recv
         if m.t_capture < s.t_capture:
             s.t_capture = m.t_capture
         if t_recv - m.t_send > s.transport:
@@ -429,6 +433,9 @@ class ServerCore:
         p /= p.sum(1, keepdims=True)
         t_dec = time.time() if now is None else now
         out = []
+        for s in group:
+            self.stages.add("transport", s.transport)
+            self.stages.add("server", t_dec - s.t_last)
         for i, s in enumerate(group):
             missing = [] if s.mask == self._all else [k for k in range(self.K) if not s.mask >> k & 1]
             out.append({"frame": s.frame, "version": v, "pred": int(p[i].argmax()), "probs": p[i],
@@ -474,6 +481,7 @@ class ServerCore:
         with self._cond:
             s.update(frame=self.last_decoded, counters=dict(self.counters, open=len(self.open)))
             s["info"] = {"alive": sorted(self.alive), "snr_db": self.snr.all() if self.snr else None,
+                         "transport_ms": self.stages.summary().get("transport"),
                          "clock": None if self.window is None else
                          {"fps": self.window.clock.fps, "t0": self.window.clock.t0, "window_s": self.window.window_s,
                           "from": "config" if self.clock_given else "devices"}}

@@ -109,7 +109,7 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
     def stats() -> dict[str, Any]:
         s = status()
         return {"counters": s["counters"], "version": core.vm.active, "versions": core.vm.history,
-                "snr_db": core.snr_estimates()}
+                "snr_db": core.snr_estimates(), "stage_ms": core.stages.summary()}
 
     rt.status_fn, rt.stats_fn = status, stats
     session = rt.open(ZenohConfig(connect=o.connect))
