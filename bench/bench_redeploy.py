@@ -1,9 +1,11 @@
 """Live redeploy latency, lost and mismatched frames (target (d)), measured.
 
-    python bench/bench_redeploy.py [--repeat 3] [--fps 4] [--checkpoint DIR] [--out runs/bench/redeploy.json]
+    python bench/bench_redeploy.py [--repeat 3] [--fps 4] [--devices 4] [--replay] [--checkpoint DIR]
+                                   [--out FILE.json]
 
-Runs ``edge-emu up --devices 4`` (router, server, adaptation service, 4 devices, all separate
-processes on 127.0.0.1) ``--repeat`` times, each until 8 s after its redeploy, with a short
+Runs ``edge-emu up --devices K`` (router, server, adaptation service, K devices, all separate
+processes on 127.0.0.1; with ``--replay`` the K devices are replayed, 32 per process)
+``--repeat`` times, each until 8 s after its redeploy, with a short
 adaptation (``--adapt-after 30``, 2 + 1 epochs: the redeploy, not DASEIN, is measured here).
 Without ``--checkpoint`` it uses a fresh checkpoint with untrained heads (resnet18, weights
 ``none``) on a small built-in dataset, which exercises exactly the same rollout.
@@ -32,13 +34,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import busy_fraction, child_env, cli, machine, make_checkpoint, spread, write_result  # noqa: E402
+from _common import busy_fraction, child_env, cli, loadavg, machine, make_checkpoint, spread, write_result  # noqa: E402
 
 
-def one_run(ck: Path, data: Path, fps: float, out: Path) -> dict:
-    cmd = cli("up", "--devices", "4", "--checkpoint", str(ck), "--data", str(data), "--fps", f"{fps:g}",
+def one_run(ck: Path, data: Path, fps: float, out: Path, K: int = 4, replay: bool = False) -> dict:
+    cmd = cli("up", "--devices", str(K), "--checkpoint", str(ck), "--data", str(data), "--fps", f"{fps:g}",
               "--duration", "150", "--adapt-after", "30", "--after-redeploy", "8", "--adapt-epochs", "2",
-              "--finetune-epochs", "1", "--out", str(out), "--no-live")
+              "--finetune-epochs", "1", "--out", str(out), "--no-live", *(["--replay"] if replay else []))
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=400, env=child_env(), cwd=Path(__file__).resolve().parents[1])
     if r.returncode != 0:
         raise RuntimeError(f"up failed ({r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
@@ -60,13 +62,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--fps", type=float, default=4.0)
+    ap.add_argument("--devices", type=int, default=4)
+    ap.add_argument("--replay", action="store_true", help="replayed devices (edge-emu device --replay)")
     ap.add_argument("--checkpoint", type=Path, help="a trained checkpoint (default: untrained heads)")
     ap.add_argument("--data", type=Path, help="its dataset (default: a small built-in one)")
     ap.add_argument("--out", type=Path)
     ap.add_argument("--keep", type=Path, help="copy each run's report, stats and logs here")
     a = ap.parse_args()
-    if not (1 <= a.repeat <= 10 and 0 < a.fps <= 50):
-        raise SystemExit("bounds: 1..10 repeats, fps <= 50")
+    if not (1 <= a.repeat <= 30 and 0 < a.fps <= 50 and 1 <= a.devices <= 256):
+        raise SystemExit("bounds: 1..30 repeats, fps <= 50, 1..256 devices")
     from edge_emulator.data import generate_builtin
 
     info = machine()
@@ -76,9 +80,9 @@ def main() -> None:
         work = Path(tmp)
         os.environ["EDGE_EMU_CACHE"] = str(work / "cache")
         data = a.data or generate_builtin(work / "data", per_class=8, seed=0)
-        ck = a.checkpoint or make_checkpoint(work / "ckpt", num_devices=4, backbone="resnet18", data=data)
+        ck = a.checkpoint or make_checkpoint(work / "ckpt", num_devices=a.devices, backbone="resnet18", data=data)
         for rep in range(a.repeat):
-            r = one_run(ck, data, a.fps, work / f"run{rep}")
+            r = one_run(ck, data, a.fps, work / f"run{rep}", a.devices, a.replay)
             r["repeat"] = rep
             if a.keep:
                 import shutil
@@ -91,10 +95,12 @@ def main() -> None:
                   f"mismatched {r['mismatched_version_frames']}", file=sys.stderr, flush=True)
             runs.append(r)
     info["busy_after"] = round(busy_fraction(1.0), 2)
+    info["loadavg_after"] = loadavg()
     summary = {k: spread([r[k] for r in runs if r.get(k) is not None])
                for k in ("redeploy_seconds", "publish_s", "ack_s", "switch_s")}
     summary["frames_lost"] = [r["frames_lost"] for r in runs]
     summary["mismatched_version_frames"] = [r["mismatched_version_frames"] for r in runs]
+    summary["within_1s"] = sum(1 for r in runs if r["redeploy_seconds"] is not None and r["redeploy_seconds"] <= 1.0)
     write_result(a.out, {"bench": "redeploy", "args": vars(a) | {"out": str(a.out)}, "machine": info,
                          "summary": summary, "runs": runs})
 

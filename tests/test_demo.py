@@ -75,3 +75,16 @@ def test_demo_domain_shift_shows_the_gain(tmp_path, monkeypatch):
     assert gain >= 10.0, (r["accuracy_before"], r["accuracy_after"])
     assert r["accuracy_after"] >= 0.65, r["accuracy_after"]
     assert "\n".join(summary_lines(r))
+
+
+def test_summary_says_when_a_rollout_failed_or_went_unconfirmed():
+    r = _report(versions=[{"version": 0, "frames": 300}], accuracy_after=None, party_versions={},
+                rollouts=[{"version": 1, "failed": {"reason": "not acknowledged within 60 s",
+                                                    "unacknowledged": ["device/2"]}, "unconfirmed": None}])
+    text = "\n".join(summary_lines(r))
+    assert "rollout of version 1 failed (not acknowledged within 60 s; unacknowledged: device/2)" in text
+    assert "nothing was committed" in text
+    r = _report(rollouts=[{"version": 1, "failed": None, "unconfirmed": ["device/3"]}])
+    assert "never confirmed by device/3" in "\n".join(summary_lines(r))
+    assert "WARNING" not in "\n".join(summary_lines(_report(rollouts=[{"version": 1, "failed": None,
+                                                                          "unconfirmed": None}])))

@@ -88,6 +88,7 @@ def test_up_end_to_end(ckpt, builtin_small, tmp_path, replay):
     assert r["frames_decoded"] > 60
     assert [v["version"] for v in r["versions"]] == [0, 1], r["versions"]
     assert r["redeploy_seconds"] is not None
+    assert [(ro["version"], ro["failed"]) for ro in r["rollouts"]] == [(1, None)], r["rollouts"]
     assert r["frames_lost"] == 0
     assert r["mismatched_version_frames"] == 0
     assert r["accuracy_after"] > r["accuracy_before"], (r["accuracy_before"], r["accuracy_after"])

@@ -70,6 +70,15 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
                      f"rejected messages: {r['rejected_messages']['total']}.")
     else:
         lines.append(f"4. Frames lost: {r['frames_lost']}, frames mixing versions: {r['mismatched_version_frames']}.")
+    for ro in r.get("rollouts") or []:
+        if ro.get("failed"):
+            f = ro["failed"]
+            lines.append(f"WARNING: the rollout of version {ro['version']} failed ({f.get('reason')}; unacknowledged: "
+                         f"{', '.join(f.get('unacknowledged') or []) or '-'}): nothing was committed, every party "
+                         "stayed on its version.")
+        elif ro.get("unconfirmed"):
+            lines.append(f"WARNING: version {ro['version']} was committed but never confirmed by "
+                         f"{', '.join(ro['unconfirmed'])}: they switch when the commit reaches them.")
     if r.get("wall_seconds") is not None:
         m, s = divmod(int(round(r["wall_seconds"])), 60)
         lines.append(f"Whole run: {m} min {s:02d} s (source training included). Report: {r.get('report_path')}")

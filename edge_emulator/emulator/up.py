@@ -439,6 +439,9 @@ def _report(o: UpOptions, ckpt: Path, meta: dict, monitor, stats_dir: Path, K: i
         "accuracy_before_complete_frames": before["accuracy_complete"] if before else None,
         "accuracy_after_complete_frames": final["accuracy_complete"] if final and final["version"] > 0 else None,
         "redeploy_seconds": last_rollout.get("redeploy_seconds") if last_rollout else None,
+        # every rollout the adaptation service made, with what went wrong (a failed one committed nothing)
+        "rollouts": [{"version": v, "failed": r.get("failed"), "unconfirmed": r.get("unconfirmed"),
+                      "redeploy_seconds": r.get("redeploy_seconds")} for v, r in sorted(rollouts.items())],
         "latency_ms_p50": summ["latency_ms_p50"],
         "latency_ms_p99": summ["latency_ms_p99"],
         "transport_ms_p50": summ["transport_ms_p50"],
