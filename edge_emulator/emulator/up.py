@@ -170,9 +170,9 @@ def _live_table(snap: dict, K: int, elapsed: float, o: UpOptions, link_snr: list
         t.add_column(c)
     lat = "-" if snap["latency_p50"] is None else f"{snap['latency_p50']:.1f} / {snap['latency_p99']:.1f}"
     acc = "-" if snap["accuracy"] is None else f"{snap['accuracy']:.1%}"
-    snr = "-" if not snap["snr"] else " ".join("-" if s is None else f"{s:.1f}" for s in snap["snr"])
+    snr = _snr_text(snap["snr"])
     if link_snr:
-        snr += f" (set {' '.join(f'{s:g}' for s in link_snr)})"
+        snr += f" (set {_snr_text(link_snr)})"
     a = snap["adapter"]
     ad = "-" if not a else f"{a['state']} {a.get('detail') or ''}" + (
         f" {a['progress']:.0%}" if a["state"] == "training" and a.get("progress") is not None else "")
@@ -181,11 +181,23 @@ def _live_table(snap: dict, K: int, elapsed: float, o: UpOptions, link_snr: list
     return t
 
 
+def _snr_text(snr: list | None, full_up_to: int = 8) -> str:
+    """The SNR estimates: each of up to ``full_up_to`` devices, else min / median / max."""
+    if not snr:
+        return "-"
+    if len(snr) <= full_up_to:
+        return ",".join("-" if s is None else f"{s:.1f}" for s in snr)
+    known = sorted(s for s in snr if s is not None)
+    if not known:
+        return "-"
+    return f"{known[0]:.1f}..{known[-1]:.1f} (median {known[len(known) // 2]:.1f}, {len(known)}/{len(snr)})"
+
+
 def _line(snap: dict, K: int, elapsed: float) -> str:
     acc = "-" if snap["accuracy"] is None else f"{snap['accuracy']:.1%}"
     lat = "-" if snap["latency_p50"] is None else f"{snap['latency_p50']:.0f}/{snap['latency_p99']:.0f} ms"
     a = snap["adapter"]
-    snr = "-" if not snap["snr"] else ",".join("-" if s is None else f"{s:.1f}" for s in snap["snr"])
+    snr = _snr_text(snap["snr"])
     return (f"[{elapsed:5.0f} s] frames {snap['frames']} ({snap['fps']:.1f}/s) latency {lat} acc {acc} "
             f"v{snap['version']} devices {len(snap['devices_up'])}/{K} snr {snr} "
             f"adapter {a['state'] + ' ' + (a.get('detail') or '') if a else '-'}")
