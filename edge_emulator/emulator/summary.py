@@ -32,7 +32,9 @@ def live_everywhere(r: dict[str, Any]) -> bool:
 def summary_lines(r: dict[str, Any]) -> list[str]:
     K = r["devices"]
     src, tgt = r.get("source_domain") or "the source domain", r.get("target_domain") or "the target domain"
-    links = ", ".join(f"{s:g}" for s in r.get("link_snr_db") or [])
+    ls = r.get("link_snr_db") or []
+    links = (", ".join(f"{s:g}" for s in ls) if len(ls) <= 8 else
+             f"{ls[0]:g} on all {len(ls)}" if len(set(ls)) == 1 else f"{min(ls):g} to {max(ls):g}")
     src_snr = r.get("source_snr_db") or []
     src_snr_s = f"{src_snr[0]:g} dB" if src_snr and len(set(src_snr)) == 1 else ", ".join(f"{s:g}" for s in src_snr)
     sm = r.get("source_model") or {}
