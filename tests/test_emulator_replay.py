@@ -337,7 +337,7 @@ def test_clock_skew_is_measured_from_frame_ids_warned_and_sizes_the_switch_margi
 
 
 def test_switch_margin_is_sized_from_the_measured_transport_latency(tmp_path, base_system):
-    """Without --margin the commit names the first frame due more than 4 x the transport p99 the
+    """Without --margin the commit names the first frame due more than 4 x the transport p90 the
     edge server reports (at least 0.1 s; 0.5 s until it has reported one)."""
     from edge_emulator.adapter.core import DEFAULT_MARGIN_S, MIN_MARGIN_S, PROPAGATION_SAFETY
     from edge_emulator.emulator.common import FrameClock
@@ -349,8 +349,8 @@ def test_switch_margin_is_sized_from_the_measured_transport_latency(tmp_path, ba
         assert core.propagation_margin() == DEFAULT_MARGIN_S
         assert core.switch_frame(None, now=now) == clock.frame_at(now + DEFAULT_MARGIN_S) + 1
 
-        def server_reports(p99_ms):
-            core.on_status(status("server", "0", info={"transport_ms": {"n": 100, "p50": 1.0, "p99": p99_ms}}),
+        def server_reports(p90_ms):
+            core.on_status(status("server", "0", info={"transport_ms": {"n": 100, "p50": 1.0, "p90": p90_ms, "p99": 3 * p90_ms}}),
                            "server", "0", now=now)
 
         server_reports(60.0)

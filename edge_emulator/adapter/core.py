@@ -18,7 +18,7 @@
   a commit comes from the adapter's own frame clock (given, or adopted from a strict majority
   of the devices, :class:`~edge_emulator.emulator.clock.ClockVote`), never from a single report;
 * sizes the switch margin from measurements: a commit names the first frame due more than
-  ``PROPAGATION_SAFETY`` x the transport latency p99 the edge server reports (at least
+  ``PROPAGATION_SAFETY`` x the transport latency p90 the edge server reports (at least
   ``MIN_MARGIN_S``) ahead, plus the largest lead of a party's clock, which it measures from the
   frame ids in their status messages (:meth:`AdapterCore.clock_offsets`), warning above
   ``skew_warn_s``; at most ``MAX_MARGIN_S`` in all;
@@ -70,7 +70,7 @@ SKEW_WARN_S = 0.25  # a party whose frame ids run this far ahead of the adapter'
 MAX_MARGIN_S = 10.0  # the switch margin never grows beyond this (a party further ahead switches late)
 DEFAULT_MARGIN_S = 0.5  # the switch margin until the edge server has measured the transport latency
 MIN_MARGIN_S = 0.1  # never less (scheduling jitter of the parties' processes)
-PROPAGATION_SAFETY = 4.0  # x the measured transport p99
+PROPAGATION_SAFETY = 4.0  # x the measured transport p90
 SNR_RANGE_DB = (-20.0, 40.0)  # an SNR estimate is clamped into this range
 SNR_HISTORY = 15  # the step-2 SNR is the median of the last estimates per device (one spike is ignored)
 
@@ -131,7 +131,7 @@ class AdapterCore:
         self.statuses: dict[tuple[str, str], dict] = {}
         self.skew_warn_s = float(skew_warn_s)
         self._leads: dict[str, deque] = {}  # party -> recent (frame time - receive time) samples
-        self._transport_p99_s: float | None = None  # the edge server's measured transport latency p99
+        self._transport_p90_s: float | None = None  # the edge server's measured transport latency p90
         self._warned_skew: set[str] = set()
         self._snr_hist: deque = deque(maxlen=SNR_HISTORY)
         self.snr_est: list[float] | None = None
@@ -255,9 +255,9 @@ class AdapterCore:
                     raise WireError("implausible_frame", f"{key_role}/{key_id} reports frame {msg['frame']}, "
                                     f"the clock is at {cur}")
         if key_role == "server":  # the transport latency it measures sizes the switch margin
-            p99 = ((msg.get("info") or {}).get("transport_ms") or {}).get("p99")
-            if isinstance(p99, (int, float)) and math.isfinite(p99) and 0 <= p99 <= 1000 * MAX_MARGIN_S:
-                self._transport_p99_s = p99 / 1000.0
+            p90 = ((msg.get("info") or {}).get("transport_ms") or {}).get("p90")
+            if isinstance(p90, (int, float)) and math.isfinite(p90) and 0 <= p90 <= 1000 * MAX_MARGIN_S:
+                self._transport_p90_s = p90 / 1000.0
         party = self._party(key_role, key_id)
         if party is not None and msg.get("frame") is not None and win is not None:
             self._note_lead(party, win.clock.time_of(msg["frame"]) - now)
@@ -293,11 +293,12 @@ class AdapterCore:
 
     def propagation_margin(self) -> float:
         """How far ahead a commit must name its switch frame for every party to hold it in time:
-        ``PROPAGATION_SAFETY`` x the p99 of the transport latency the edge server measures (device
-        publish -> server receive, the path a commit takes too), at least ``MIN_MARGIN_S``;
+        ``PROPAGATION_SAFETY`` x the p90 of the transport latency the edge server measures (device
+        publish -> server receive, the path a commit takes too; the p90, not the p99, so that the
+        start-up's first slow frames do not set it for minutes), at least ``MIN_MARGIN_S``;
         ``DEFAULT_MARGIN_S`` until the server has reported one."""
-        p99 = self._transport_p99_s
-        return DEFAULT_MARGIN_S if p99 is None else max(MIN_MARGIN_S, PROPAGATION_SAFETY * p99)
+        p90 = self._transport_p90_s
+        return DEFAULT_MARGIN_S if p90 is None else max(MIN_MARGIN_S, PROPAGATION_SAFETY * p90)
 
     def switch_frame(self, margin_s: float | None = None, now: float | None = None) -> int | None:
         """The commit's switch frame: the first frame due more than ``margin_s`` seconds from now

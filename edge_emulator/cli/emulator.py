@@ -204,7 +204,7 @@ def adapter(
     finetune_epochs: FinetuneEpochsOpt = None,
     batch_size: int = typer.Option(SERVICE_BATCH_SIZE, "--batch-size", help="n_b of the service's DASEIN (it adapts on tens of samples: 16, not the dsan preset's 32)"),
     seed: int = typer.Option(0, "--seed"),
-    margin: Optional[float] = typer.Option(None, "--margin", help="Commit the switch this many seconds ahead of the devices (plus their measured clock lead); default: 4 x the transport p99 the server measures, at least 0.1 s, 0.5 s until measured"),
+    margin: Optional[float] = typer.Option(None, "--margin", help="Commit the switch this many seconds ahead of the devices (plus their measured clock lead); default: 4 x the transport p90 the server measures, at least 0.1 s, 0.5 s until measured"),
     ack_timeout: float = typer.Option(60.0, "--ack-timeout", help="Fail a rollout that a party does not acknowledge within this many seconds"),
     fps: Optional[float] = typer.Option(None, "--fps", help=CLOCK_FPS_HELP),
     t0: Optional[float] = typer.Option(None, "--t0", help=CLOCK_T0_HELP),

@@ -33,11 +33,11 @@ class StageTimes:
             self._d[stage].append(seconds * 1000.0)
 
     def summary(self) -> dict[str, dict[str, float]]:
-        """``{stage: {"n", "p50", "p99"}}`` (ms) of the stages that have durations."""
+        """``{stage: {"n", "p50", "p90", "p99"}}`` (ms) of the stages that have durations."""
         with self._lock:
             snap = {s: np.fromiter(d, dtype=np.float64) for s, d in self._d.items() if d}
-        return {s: {"n": int(a.size), "p50": round(float(np.percentile(a, 50)), 3),
-                    "p99": round(float(np.percentile(a, 99)), 3)} for s, a in snap.items()}
+        return {s: {"n": int(a.size), **{f"p{q}": round(float(np.percentile(a, q)), 3) for q in (50, 90, 99)}}
+                for s, a in snap.items()}
 
 
 def merge(summaries: Iterable[dict | None]) -> dict[str, dict[str, float]]:
