@@ -1,6 +1,6 @@
 """Durable store of the offered target features (the adaptation service's collection).
 
-One SQLite database (``sqlite3``, standard library) in WAL mode, one row per accepted offer::
+One SQLite database (``sqlite3``, standard library) with a rollback journal, one row per accepted offer::
 
     offers(seq INTEGER PRIMARY KEY, frame, device, f BLOB, crc, t)   UNIQUE(frame, device)
 
@@ -9,12 +9,16 @@ One SQLite database (``sqlite3``, standard library) in WAL mode, one row per acc
 
 * **Durability.** :meth:`OfferStore.add` returns True only once the row's transaction has
   committed, so an acknowledged offer survives the process being killed (SIGKILL; tested by
-  the emulator's fault tests). With ``fsync=True`` (the default) the database runs
-  ``synchronous=FULL``: in WAL mode SQLite then syncs the write-ahead log at every commit, which
-  by SQLite's documentation also keeps it through an OS crash or power loss (not tested here);
-  the price is one fsync per offer (3-4 ms on the shared test machine; the emulator offers a few
-  dozen a second). ``fsync=False`` runs ``synchronous=NORMAL``: as safe against a killed
-  process, but the last commits may be lost on a power failure.
+  the emulator's fault tests). A committed row lives in the database file itself
+  (``journal_mode=TRUNCATE``), not in a write-ahead log: WAL frames are checksummed in a chain,
+  so one damaged frame made SQLite drop every later commit, silently (bench/faults.py found it;
+  tests/test_store_durability.py). With ``fsync=True`` (the default) the database runs
+  ``synchronous=FULL``: SQLite syncs the journal and the database at every commit, which by
+  SQLite's documentation also keeps it through an OS crash or power loss (not tested here); the
+  price is a few fsyncs per offer (the emulator offers a few dozen a second). ``fsync=False``
+  runs ``synchronous=NORMAL``: as safe against a killed process, but the last commits may be lost
+  on a power failure. A read-only opening of a store whose writer was killed in the middle of a
+  commit (a hot journal) reads a copy with that commit rolled back, never touching the store.
 * **Failed writes.** A write that fails (disk full, I/O error) is rolled back by SQLite, counted
   in ``write_errors`` and reported as :class:`StoreWriteError`; nothing is acknowledged and no
   earlier record is touched. Once space is free again writes go on.
@@ -41,8 +45,10 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import sqlite3
 import struct
+import tempfile
 import threading
 import time
 import zlib
@@ -69,7 +75,6 @@ CREATE TABLE IF NOT EXISTS offers (
 CREATE TABLE IF NOT EXISTS meta (k TEXT PRIMARY KEY, v TEXT NOT NULL);
 """
 _CHUNK = 512
-_WAL_PAGES = 128  # checkpoint the write-ahead log every 128 pages (512 KiB)
 
 
 class StoreWriteError(OSError):
@@ -107,6 +112,7 @@ class OfferStore:
         self._incomplete: set[int] = set()
         self.rebuilt_from: Path | None = None
         self._conn: sqlite3.Connection | None = None
+        self._copy_dir: str | None = None  # read-only opening after a crash mid-commit: a rolled-back copy
         if readonly and not self.path.exists():
             return
         if not readonly:
@@ -117,13 +123,22 @@ class OfferStore:
     # -- open --------------------------------------------------------------------------------
     def _connect(self) -> sqlite3.Connection:
         if self.readonly:
+            journal = Path(f"{self.path}-journal")
+            if journal.exists() and journal.stat().st_size > 0:  # the writer died mid-commit (a hot journal)
+                self._copy_dir = tempfile.mkdtemp(prefix="offer-store-")
+                for p in (self.path, journal):
+                    shutil.copyfile(p, Path(self._copy_dir) / p.name)
+                # read-write on the copy: SQLite rolls the unfinished commit back there
+                return sqlite3.connect(str(Path(self._copy_dir) / self.path.name), timeout=30, isolation_level=None,
+                                       check_same_thread=False)
             conn = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True, timeout=30,
                                    isolation_level=None, check_same_thread=False)
             return conn
         conn = sqlite3.connect(str(self.path), timeout=30, isolation_level=None, check_same_thread=False)
-        conn.execute("PRAGMA journal_mode=WAL")
+        # a rollback journal, not WAL: a committed row is in the database file (module docstring);
+        # a store of earlier versions in WAL mode is converted (its log checkpointed first)
+        conn.execute("PRAGMA journal_mode=TRUNCATE")
         conn.execute(f"PRAGMA synchronous={'FULL' if self.fsync else 'NORMAL'}")
-        conn.execute(f"PRAGMA wal_autocheckpoint={_WAL_PAGES}")  # keeps the write-ahead log small
         conn.executescript(_SCHEMA)
         for k, v in (("num_devices", self.K), ("feature_dim", self.a_in)):
             row = conn.execute("SELECT v FROM meta WHERE k = ?", (k,)).fetchone()
@@ -201,7 +216,7 @@ class OfferStore:
     def _rebuild(self, seqs: list[int]) -> None:
         """Copy the readable rows into a fresh database and swap it in (keeps the damaged file)."""
         tmp = self.path.with_name(self.path.name + ".rebuild")
-        for p in (tmp, Path(f"{tmp}-wal"), Path(f"{tmp}-shm")):
+        for p in (tmp, Path(f"{tmp}-wal"), Path(f"{tmp}-shm"), Path(f"{tmp}-journal")):
             p.unlink(missing_ok=True)
         new = sqlite3.connect(str(tmp), isolation_level=None)
         new.executescript(_SCHEMA)
@@ -218,7 +233,7 @@ class OfferStore:
         self._conn.close()
         self.rebuilt_from = self.path.with_name(f"{self.path.name}.damaged-{int(time.time())}")
         os.replace(self.path, self.rebuilt_from)
-        for suffix in ("-wal", "-shm"):
+        for suffix in ("-wal", "-shm", "-journal"):
             Path(f"{self.path}{suffix}").unlink(missing_ok=True)
         os.replace(tmp, self.path)
         dfd = os.open(self.path.parent, os.O_RDONLY)
@@ -300,8 +315,8 @@ class OfferStore:
                 try:
                     self._conn.execute("INSERT INTO offers(frame, device, f, crc, t) VALUES (?, ?, ?, ?, ?)", row)
                 except sqlite3.OperationalError:
-                    # disk full or I/O error: the statement was rolled back. Move the write-ahead
-                    # log into the database (its space is reused then) and try once more.
+                    # disk full or I/O error: the statement was rolled back. Move a write-ahead
+                    # log left by an earlier version into the database and try once more.
                     self._checkpoint()
                     self._conn.execute("INSERT INTO offers(frame, device, f, crc, t) VALUES (?, ?, ?, ?, ?)", row)
             except sqlite3.IntegrityError:  # on disk already (another writer): not ours to count twice
@@ -412,3 +427,6 @@ class OfferStore:
             if self._conn is not None:
                 self._conn.close()
                 self._conn = None
+            if self._copy_dir is not None:
+                shutil.rmtree(self._copy_dir, ignore_errors=True)
+                self._copy_dir = None
