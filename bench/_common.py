@@ -254,6 +254,31 @@ class StatusWatch:
             return self.latest.get((role, id))
 
 
+def bench_parser(doc: str, *, repeat: int | None = None):
+    """The options every benchmark shares: ``--out FILE.json`` (and ``--repeat N``)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=doc.strip().splitlines()[0])
+    if repeat is not None:
+        ap.add_argument("--repeat", type=int, default=repeat)
+    ap.add_argument("--out", type=Path, help="write the result JSON here (it is printed either way)")
+    return ap
+
+
+def machine_before() -> dict[str, Any]:
+    """The machine, its load average and how busy its CPUs are, before a benchmark."""
+    info = machine()
+    info["busy_before"] = round(busy_fraction(1.0), 2)
+    return info
+
+
+def machine_after(info: dict[str, Any]) -> dict[str, Any]:
+    """... and after it (a busy machine is said beside the figures, never hidden)."""
+    info["busy_after"] = round(busy_fraction(1.0), 2)
+    info["loadavg_after"] = loadavg()
+    return info
+
+
 def write_result(path: Path | None, result: dict) -> None:
     text = json.dumps(result, indent=1, default=str)
     if path:

@@ -24,7 +24,6 @@ runs. Loopback only, multicast scouting off, bounded by ``--seconds``.
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing as mp
 import sys
 import tempfile
@@ -35,7 +34,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import (  # noqa: E402
-    Proc, busy_fraction, child_env, cli, loadavg, machine, make_checkpoint, pct, spread, start_router, write_result,
+    Proc, bench_parser, child_env, cli, machine_after, machine_before, make_checkpoint, pct, spread,
+    start_router, write_result,
 )
 from bench_server import CLOCK_FPS, FRAME_BASE  # noqa: E402
 
@@ -198,22 +198,19 @@ def one_run(K: int, fps: float, seconds: float, work: Path, log_dir: Path, recei
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = bench_parser(__doc__, repeat=3)
     ap.add_argument("--devices", type=int, default=4)
     ap.add_argument("--fps", type=float, default=25.0, help="frames per second of every device")
     ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--receivers", default="server,bare",
                     help="server: the real `edge-emu server`; bare: a plain subscriber process (the transport alone)")
     ap.add_argument("--express", action="store_true", help="publish with express=True (no batching), as an option")
-    ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     receivers = a.receivers.split(",")
     if not (1 <= a.devices <= 64 and 0 < a.fps <= 1000 and 0 < a.seconds <= 300 and 1 <= a.repeat <= 10
             and set(receivers) <= {"server", "bare"}):
         raise SystemExit("bounds: 1..64 devices, fps <= 1000, <= 300 s, <= 10 repeats, receivers server,bare")
-    info = machine()
-    info["busy_before"] = round(busy_fraction(1.0), 2)
+    info = machine_before()
     runs = []
     with tempfile.TemporaryDirectory(prefix="bench-latency-") as tmp:
         for rep in range(a.repeat):
@@ -224,8 +221,7 @@ def main() -> None:
                       f"max {r['done_max_ms']} ms  (transport p50 {r['p50_ms']} ms; {r['done_frames']} frames, "
                       f"{r['incomplete']} incomplete)", file=sys.stderr, flush=True)
                 runs.append(r)
-    info["busy_after"] = round(busy_fraction(1.0), 2)
-    info["loadavg_after"] = loadavg()
+    machine_after(info)
     summary = {rc: {q: spread([r[q] for r in runs if r["receiver"] == rc])
                     for q in ("p50_ms", "p99_ms", "max_ms", "done_p50_ms", "done_p99_ms", "done_max_ms")}
                for rc in receivers}

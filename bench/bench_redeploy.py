@@ -24,7 +24,6 @@ Bounded: each ``up`` has ``--duration 150`` and is killed after 400 s.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -34,7 +33,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import busy_fraction, child_env, cli, loadavg, machine, make_checkpoint, spread, write_result  # noqa: E402
+from _common import (  # noqa: E402
+    bench_parser, child_env, cli, machine_after, machine_before, make_checkpoint, spread,
+    write_result,
+)
+
 
 
 def one_run(ck: Path, data: Path, fps: float, out: Path, K: int = 4, replay: bool = False) -> dict:
@@ -59,22 +62,19 @@ def one_run(ck: Path, data: Path, fps: float, out: Path, K: int = 4, replay: boo
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=3)
+    ap = bench_parser(__doc__, repeat=3)
     ap.add_argument("--fps", type=float, default=4.0)
     ap.add_argument("--devices", type=int, default=4)
     ap.add_argument("--replay", action="store_true", help="replayed devices (edge-emu device --replay)")
     ap.add_argument("--checkpoint", type=Path, help="a trained checkpoint (default: untrained heads)")
     ap.add_argument("--data", type=Path, help="its dataset (default: a small built-in one)")
-    ap.add_argument("--out", type=Path)
     ap.add_argument("--keep", type=Path, help="copy each run's report, stats and logs here")
     a = ap.parse_args()
     if not (1 <= a.repeat <= 30 and 0 < a.fps <= 50 and 1 <= a.devices <= 256):
         raise SystemExit("bounds: 1..30 repeats, fps <= 50, 1..256 devices")
     from edge_emulator.data import generate_builtin
 
-    info = machine()
-    info["busy_before"] = round(busy_fraction(1.0), 2)
+    info = machine_before()
     runs = []
     with tempfile.TemporaryDirectory(prefix="bench-redeploy-") as tmp:
         work = Path(tmp)
@@ -94,8 +94,7 @@ def main() -> None:
                   f"{r.get('ack_s')} switch {r.get('switch_s')}), lost {r['frames_lost']}, "
                   f"mismatched {r['mismatched_version_frames']}", file=sys.stderr, flush=True)
             runs.append(r)
-    info["busy_after"] = round(busy_fraction(1.0), 2)
-    info["loadavg_after"] = loadavg()
+    machine_after(info)
     summary = {k: spread([r[k] for r in runs if r.get(k) is not None])
                for k in ("redeploy_seconds", "publish_s", "ack_s", "switch_s")}
     summary["frames_lost"] = [r["frames_lost"] for r in runs]

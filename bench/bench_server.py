@@ -27,7 +27,6 @@ Loopback only, multicast scouting off; every run bounded by ``--seconds`` (+ sta
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing as mp
 import struct
 import sys
@@ -39,8 +38,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import (  # noqa: E402
-    Proc, busy_fraction, child_env, cli, loadavg, machine, make_checkpoint, proc_cpu_seconds, spread, start_router,
-    write_result,
+    Proc, bench_parser, child_env, cli, machine_after, machine_before, make_checkpoint,
+    proc_cpu_seconds, spread, start_router, write_result,
 )
 
 FRAME_BASE = 1 << 33  # frame ids >= 2**32 are msgpack uint64: a fixed 8-byte field to patch
@@ -304,20 +303,17 @@ def plot(summary: dict, path: Path, info: dict) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = bench_parser(__doc__, repeat=1)
     ap.add_argument("--devices", default="4,16,64,256", help="emulated device counts K")
     ap.add_argument("--publishers", type=int, default=2)
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--rate", type=float, default=0.0, help="total feature messages/s (0: as fast as possible)")
-    ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--sinks", default="server,bare", help="which sinks to measure")
-    ap.add_argument("--out", type=Path)
     ap.add_argument("--plot", type=Path, help="PNG of messages/s and CPU per message against K")
     a = ap.parse_args()
     if not (1 <= a.publishers <= 16 and 0 < a.seconds <= 120 and 1 <= a.repeat <= 10):
         raise SystemExit("bounds: 1..16 publishers, 0..120 s, 1..10 repeats")
-    info = machine()
-    info["busy_before"] = round(busy_fraction(1.0), 2)
+    info = machine_before()
     runs = []
     with tempfile.TemporaryDirectory(prefix="bench-server-") as tmp:
         work = Path(tmp)
@@ -330,8 +326,7 @@ def main() -> None:
                           f"CPU/msg  util {r['cpu_util']}  lost {r['lost']}", file=sys.stderr, flush=True)
                     runs.append(r)
     summary = summarise(runs)
-    info["busy_after"] = round(busy_fraction(1.0), 2)
-    info["loadavg_after"] = loadavg()
+    machine_after(info)
     if a.plot:
         plot(summary, a.plot, info)
     write_result(a.out, {"bench": "server", "args": vars(a) | {"out": str(a.out), "plot": str(a.plot)},

@@ -22,7 +22,6 @@ the values), same replayed target stream (the built-in data, domain ``clutter``)
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -33,7 +32,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import Proc, busy_fraction, child_env, cli, machine, make_checkpoint, spread, start_router, write_result  # noqa: E402
+from _common import (  # noqa: E402
+    Proc, bench_parser, child_env, cli, machine_after, machine_before, make_checkpoint, spread,
+    start_router, write_result,
+)
+
 
 
 def one_process(ck: Path, data: Path, domain: str, threads: int, seconds: float, max_frames: int = 10_000) -> dict:
@@ -134,22 +137,19 @@ def emulator(ck: Path, data: Path, domain: str, K: int, fps: float, seconds: flo
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = bench_parser(__doc__, repeat=3)
     ap.add_argument("--devices", type=int, default=4)
     ap.add_argument("--backbone", default="resnet18")
     ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--load", type=float, default=1.5,
                     help="devices run at LOAD x the one-process rate (above 1: flat out, if the emulator can)")
     ap.add_argument("--threads", default="1,cores", help="torch threads of the one-process baseline runs")
-    ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     if not (1 <= a.devices <= 16 and 0 < a.seconds <= 120 and 1 <= a.repeat <= 10):
         raise SystemExit("bounds: 1..16 devices, <= 120 s, <= 10 repeats")
     from edge_emulator.data import generate_builtin
 
-    info = machine()
-    info["busy_before"] = round(busy_fraction(1.0), 2)
+    info = machine_before()
     runs = []
     with tempfile.TemporaryDirectory(prefix="bench-throughput-") as tmp:
         work = Path(tmp)
@@ -172,7 +172,7 @@ def main() -> None:
                   f"emulator {emu['fps']} fps ({emu['incomplete']} incomplete, skipped {emu['skipped']}); "
                   f"ratio {r['ratio']}", file=sys.stderr, flush=True)
             runs.append(r)
-    info["busy_after"] = round(busy_fraction(1.0), 2)
+    machine_after(info)
     summary = {"ratio": spread([r["ratio"] for r in runs]), "T1_fps": spread([r["T1"] for r in runs]),
                "emulator_fps": spread([r["emulator"]["fps"] for r in runs])}
     write_result(a.out, {"bench": "throughput", "args": vars(a) | {"out": str(a.out)}, "machine": info,

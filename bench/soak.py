@@ -20,7 +20,6 @@ redeploy): start-up allocations (imports, models, first batches) are not growth.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -33,8 +32,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import (  # noqa: E402
-    StatusWatch, busy_fraction, child_env, cli, machine, make_checkpoint, proc_cmdline, proc_cpu_seconds,
-    proc_descendants, proc_rss_bytes, write_result,
+    StatusWatch, bench_parser, child_env, cli, machine_after, machine_before, make_checkpoint,
+    proc_cmdline, proc_cpu_seconds, proc_descendants, proc_rss_bytes, write_result,
 )
 
 
@@ -60,21 +59,19 @@ def slope_mib_per_10min(samples: list[tuple[float, int]]) -> float | None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = bench_parser(__doc__)
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--fps", type=float, default=5.0)
     ap.add_argument("--devices", type=int, default=4)
     ap.add_argument("--sample-s", type=float, default=5.0)
     ap.add_argument("--warmup-s", type=float, default=60.0)
-    ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     if not (0 < a.minutes <= 120 and 0 < a.fps <= 100 and 1 <= a.devices <= 16 and 0.5 <= a.sample_s <= 60):
         raise SystemExit("bounds: <= 120 minutes, fps <= 100, 1..16 devices, sample 0.5..60 s")
     from edge_emulator.data import generate_builtin
     from edge_emulator.transport import ZenohConfig, free_port, open_session
 
-    info = machine()
-    info["busy_before"] = round(busy_fraction(1.0), 2)
+    info = machine_before()
     duration = a.minutes * 60
     with tempfile.TemporaryDirectory(prefix="soak-") as tmp:
         work = Path(tmp)
@@ -164,7 +161,7 @@ def main() -> None:
                                                      "crashed", "stream_seconds")} if report else None}
     if report is None:
         result["up_log_tail"] = up_tail
-    info["busy_after"] = round(busy_fraction(1.0), 2)
+    machine_after(info)
     write_result(a.out, result)
 
 
