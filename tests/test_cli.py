@@ -27,7 +27,8 @@ def _commands() -> dict[str, object]:
 
 
 def _options(cmd) -> dict[str, object]:
-    return {o: p for p in cmd.params for o in p.opts}
+    """Every flag of a command, the off-switches of boolean pairs (``--no-live``) included."""
+    return {o: p for p in cmd.params for o in (*p.opts, *getattr(p, "secondary_opts", ()))}
 
 
 def _error_lines(r) -> list[str]:
