@@ -14,7 +14,8 @@
   naming another party is refused (``status_mismatch``), as is a version that was never
   published (``unknown_version``), a reported frame outside the adapter's frame clock +-
   ``frame_window_s`` (``implausible_frame``), and an acknowledgement whose SHA-256 is not the
-  one of the bundle the adapter signed for that party (``ack_sha_mismatch``). The switch frame of
+  one of the bundle the adapter signed for that party (``ack_sha_mismatch``; a version it has no
+  record of, after ``state.json`` was lost, is not checked and acknowledges nothing). The switch frame of
   a commit comes from the adapter's own frame clock (given, or adopted from a strict majority
   of the devices, :class:`~edge_emulator.emulator.clock.ClockVote`), never from a single report;
 * sizes the switch margin from measurements: a commit names the first frame due more than
@@ -262,11 +263,15 @@ class AdapterCore:
         if party is not None and msg.get("frame") is not None and win is not None:
             self._note_lead(party, win.clock.time_of(msg["frame"]) - now)
         if party is not None:  # an acknowledgement must name the bundle the adapter signed
+            # (a version the adapter has no record of, its state.json lost, acknowledges nothing
+            # and cannot be checked: refusing the whole status would also drop the party's
+            # acknowledgement of the version being rolled out, and that rollout would fail)
             sha = lambda v: self.st["rollouts"].get(v, {}).get("sha256", {}).get(party)  # noqa: E731
-            if msg["version"] > 0 and msg.get("active_sha") != sha(msg["version"]):
-                raise WireError("ack_sha_mismatch", f"{party} runs version {msg['version']} with another bundle")
-            if msg.get("staged") is not None and msg.get("staged_sha") != sha(msg["staged"]):
-                raise WireError("ack_sha_mismatch", f"{party} staged version {msg['staged']} with another bundle")
+            v_act, v_st = msg["version"], msg.get("staged")
+            if v_act > 0 and sha(v_act) is not None and msg.get("active_sha") != sha(v_act):
+                raise WireError("ack_sha_mismatch", f"{party} runs version {v_act} with another bundle")
+            if v_st is not None and sha(v_st) is not None and msg.get("staged_sha") != sha(v_st):
+                raise WireError("ack_sha_mismatch", f"{party} staged version {v_st} with another bundle")
         msg["t_recv"] = now
         with self._lock:
             self.statuses.pop((key_role, key_id), None)
