@@ -318,6 +318,13 @@ class Faults:
             self.poll_recovery()
             time.sleep(min(0.2, max(0.0, end - time.time())))
 
+    def settle(self, timeout: float = 60.0) -> None:
+        """Wait (bounded) until the parties restarted last have recovered and all are up: one
+        fault at a time, so that each recovery and each refusal is measured on its own."""
+        end = time.time() + timeout
+        while (self.pending or not self.all_up()) and time.time() < end:
+            self.sleep(0.2)
+
     def until(self, t_rel: float) -> None:
         self.sleep(self.t_stream + t_rel - time.time())
 
@@ -616,6 +623,7 @@ class Faults:
             self.until(t)
             if name == "replay" and self.readapt():  # wait (bounded) for the second rollout to be live
                 wait_for(lambda: self.current_version() >= 2, 120)
+            self.settle()
             fn()
         self.until(D)
         end = time.time() + self.a.recovery_timeout
