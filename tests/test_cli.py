@@ -174,6 +174,13 @@ def no_work(monkeypatch):
     (["server", "--checkpoint", "/nonexistent", "--deadline-ms", "0"], "--deadline-ms must be > 0"),
     (["eval", "--checkpoint", "/nonexistent", "--domain", "d", "--pilots", "0"], "pilots"),
     (["eval", "--checkpoint", "/nonexistent", "--domain", "d", "--fps", "0"], "--fps must be > 0"),
+    (["server", "--checkpoint", "/nonexistent", "--connect", "127.0.0.1:7447"], "bad endpoint"),
+    (["device", "--checkpoint", "/nonexistent", "--index", "0", "--system", "a/b"], "bad system id"),
+    (["device", "--checkpoint", "/nonexistent", "--ids", "0-3"], "--ids needs --replay"),
+    (["device", "--checkpoint", "/nonexistent", "--replay", "--ids", "5-2"], "bad range"),
+    (["adapter", "--checkpoint", "/nonexistent", "--margin", "0"], "--margin must be within"),
+    (["up", "--replay-procs", "2"], "--replay-procs needs --replay"),
+    (["dashboard", "--connect", "127.0.0.1:7447"], "bad endpoint"),
 ])
 def test_every_option_is_checked_before_any_work(args, message, no_work, tmp_path):
     r = runner.invoke(app, [*args, *(["--out", str(tmp_path / "out")] if args[0] == "up" else [])])

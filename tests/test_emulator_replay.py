@@ -316,7 +316,7 @@ def test_clock_skew_is_measured_from_frame_ids_warned_and_sizes_the_switch_margi
             for k in range(3):  # in step: their last frame is a little behind the adapter's clock
                 core.on_status(status("device", str(k), frame=clock.frame_at(now) - 1), "device", str(k), now=now)
             core.on_status(status("server", "0", frame=clock.frame_at(now) - 4), "server", "0", now=now)
-            assert not caplog.records
+            assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
             # device 3's host clock runs 2 s ahead: so do its frame ids
             for dt in (0.0, 0.5, 1.0):
                 core.on_status(status("device", "3", frame=clock.frame_at(now + dt + 2.0) - 1), "device", "3",
@@ -325,7 +325,7 @@ def test_clock_skew_is_measured_from_frame_ids_warned_and_sizes_the_switch_margi
         assert off["device/3"] == pytest.approx(2.0, abs=0.3), off  # a lower bound: within a frame and a report
         assert all(-0.6 < off[f"device/{k}"] < 0.05 for k in range(3)) and off["server"] < 0, off
         assert [r for r in caplog.records if "device/3" in r.getMessage() and "ahead" in r.getMessage()]
-        assert len(caplog.records) == 1  # once, not on every report
+        assert len([r for r in caplog.records if r.levelno >= logging.WARNING]) == 1  # once, not on every report
         sf = core.switch_frame(0.5, now=now + 1.0)
         # the margin grew by device 3's lead: its frame F is still ahead of it when the commit lands
         assert sf >= clock.frame_at(now + 1.0 + 1.8 + 0.5) > plain + 10

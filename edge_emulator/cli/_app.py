@@ -90,9 +90,10 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from ..config import ConfigError
     from ..data import DatasetError
     from ..models import WeightsError
-    from ..transport import TransportError
+    from ..transport import SettingError, TransportError
 
-    return (ConfigError, DatasetError, WeightsError, CheckpointError, ScheduleError, TransportError, OSError)
+    return (ConfigError, DatasetError, WeightsError, CheckpointError, ScheduleError, TransportError, SettingError,
+            OSError)
 
 
 def friendly(fn: Callable) -> Callable:

@@ -13,6 +13,7 @@ from typing import Annotated, Any, Iterator, List, Optional
 
 import typer
 
+from ..config import ConfigError
 from ._app import app, console, friendly
 
 DEFAULT_DASHBOARD_PORT = 8765
@@ -28,9 +29,9 @@ def check_dashboard_host(host: str, port: int) -> None:
     from ..dashboard.web import is_loopback
 
     if not 0 <= port <= 65535:
-        raise ValueError(f"--dashboard-port must be within 0..65535, got {port}")
+        raise ConfigError(f"--dashboard-port must be within 0..65535, got {port}")
     if not host:
-        raise ValueError("--dashboard-host must not be empty")
+        raise ConfigError("--dashboard-host must not be empty")
     if not is_loopback(host):
         logging.getLogger(__name__).warning("the dashboard on %s is reachable off this host, without a login", host)
 
@@ -78,7 +79,7 @@ def dashboard(
         parse_endpoint(ep)
     KeySpace(system)  # a bad system id: one line, before any work
     if window < 1:
-        raise ValueError(f"--window must be >= 1, got {window}")
+        raise ConfigError(f"--window must be >= 1, got {window}")
     check_dashboard_host(dashboard_host, dashboard_port)
     if zenoh_config is not None:
         if not zenoh_config.is_file():
@@ -93,4 +94,4 @@ def dashboard(
                                window=window, extra_json5=zenoh_extra_json5()), stop,
               say=lambda s: console.print(s, highlight=False))
     except TransportError as exc:
-        raise ValueError(str(exc)) from None
+        raise ConfigError(str(exc)) from None

@@ -225,9 +225,11 @@ def adapter(
         raise ConfigError(f"--ack-timeout must be > 0, got {ack_timeout}")
     AdaptConfig.from_preset(DEFAULT_PRESET, epochs=adapt_epochs, finetune_epochs=finetune_epochs,
                             batch_size=batch_size).validate()
+    if margin is not None and not 0 < margin <= 10:
+        raise ConfigError(f"--margin must be within (0, 10] s, got {margin}")
+    _setup("adapter", "0", proc, peer)  # the network exposure is refused before the checkpoint is read
     k = int(read_config(checkpoint)["system"]["num_devices"])
     snr_t = parse_snr(snr_target, k) if snr_target else None
-    _setup("adapter", "0", proc, peer)
     run_adapter(AdapterOptions(checkpoint=checkpoint, connect=list(peer.connect or []), state_dir=state_dir,
                                system=proc.system, key=peer.key, key_file=peer.key_file, adapt_after=adapt_after,
                                snr_target=snr_t, epochs=adapt_epochs, finetune_epochs=finetune_epochs,

@@ -22,6 +22,7 @@ import socket
 import threading
 from pathlib import Path
 
+from ..config import ConfigError
 from .state import DashboardState
 
 log = logging.getLogger(__name__)
@@ -43,7 +44,7 @@ def is_loopback(host: str) -> bool:
 def bind(host: str, port: int) -> socket.socket:
     """A listening socket on ``host:port`` (0: a free port); ``ValueError`` (one line) if taken."""
     if not 0 <= int(port) <= 65535:
-        raise ValueError(f"dashboard port must be within 0..65535, got {port}")
+        raise ConfigError(f"dashboard port must be within 0..65535, got {port}")
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -51,7 +52,7 @@ def bind(host: str, port: int) -> socket.socket:
         sock.bind((host, int(port)))
     except OSError as exc:
         sock.close()
-        raise ValueError(f"cannot serve the dashboard on {host}:{port}: {exc.strerror}") from None
+        raise ConfigError(f"cannot serve the dashboard on {host}:{port}: {exc.strerror}") from None
     sock.listen(64)
     return sock
 
@@ -100,7 +101,7 @@ class DashboardServer:
 
     def __init__(self, state: DashboardState, host: str = "127.0.0.1", port: int = 8765, period_s: float = 0.5) -> None:
         if not 0.05 <= period_s <= 1.0:
-            raise ValueError(f"the dashboard's update period must be within 0.05..1 s, got {period_s}")
+            raise ConfigError(f"the dashboard's update period must be within 0.05..1 s, got {period_s}")
         self.state, self.host, self.period_s = state, host, float(period_s)
         self._sock = bind(host, port)
         self.port = self._sock.getsockname()[1]

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from ..config import ConfigError
 from ..transport import KeySpace, WireError, ZenohConfig, decode, device_index, load_key, safe_callback
 from ..emulator.common import FrameClock, FrameRanges, ProcessRuntime, limit_threads
 from ..emulator.net import AliveTracker, RolloutPoller, block_publisher, fetch
@@ -76,7 +77,6 @@ def default_target(folder, source: str | None) -> str:
 def parse_ids(ids: str | None, index: int | None, replay: bool) -> list[int]:
     """The device ids a process hosts: ``--index k`` alone, or ``--replay --ids`` (``0-63``,
     ``0,2,5-7``); sorted, distinct. ConfigError on anything else."""
-    from ..config import ConfigError
 
     if ids is None:
         if index is None:
@@ -245,7 +245,7 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
 
     ids = list(o.ids) if o.ids else [o.index]
     if len(ids) > 1 and not o.replay:
-        raise ValueError("several --ids need --replay (a camera process runs one backbone for one device)")
+        raise ConfigError("several --ids need --replay (a camera process runs one backbone for one device)")
     ks = KeySpace(o.system)
     host = ProcessRuntime("device", str(ids[0]) if len(ids) == 1 else f"{ids[0]}-{ids[-1]}", ks, parent_pid=o.parent_pid)
     host.install_signals()
@@ -254,10 +254,10 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
     system, meta = load_checkpoint(o.checkpoint, with_extractor=True)
     K = system.cfg.num_devices
     if any(not 0 <= k < K for k in ids) or len(set(ids)) != len(ids):
-        raise ValueError(f"device ids {ids} must be distinct and within 0..{K - 1} (the checkpoint has {K} devices)")
+        raise ConfigError(f"device ids {ids} must be distinct and within 0..{K - 1} (the checkpoint has {K} devices)")
     folder = open_dataset(o.data if o.data is not None else meta.get("data"), per_class=o.builtin_per_class)
     if list(folder.classes) != list(system.cfg.classes):
-        raise ValueError(f"the stream's classes {folder.classes} differ from the checkpoint's {system.cfg.classes}")
+        raise ConfigError(f"the stream's classes {folder.classes} differ from the checkpoint's {system.cfg.classes}")
     domain = o.domain or default_target(folder, meta.get("source"))
     snrs = [None] * len(ids) if o.snr is None else parse_snr(o.snr, len(ids))
     if o.replay:

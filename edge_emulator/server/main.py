@@ -57,7 +57,7 @@ FEATURES_QUEUE = 4096  # features received and not yet filed; when full, zenoh h
 MAX_BATCH = 512  # views filed before the frames they completed are decoded
 
 
-def receive_features(sub, core, device_of, publish, rejects) -> None:
+def receive_features(fifo, core, device_of, publish, rejects) -> None:
     """The features' own thread: take what has arrived (blocking only when nothing has), file
     the burst under one lock, then decode every frame it completed in one batch and publish.
 
@@ -67,10 +67,10 @@ def receive_features(sub, core, device_of, publish, rejects) -> None:
     the thread: refusals are counted by reason, anything else as ``callback_error:<Type>``."""
     while True:
         try:
-            batch = [sub.recv()]
-            while len(batch) < MAX_BATCH and (nxt := sub.try_recv()) is not None:
+            batch = [fifo.recv()]
+            while len(batch) < MAX_BATCH and (nxt := fifo.try_recv()) is not None:
                 batch.append(nxt)
-        except zenoh.ZError:  # undeclared: the server is stopping
+        except zenoh.ZError:  # the subscriber was undeclared: the server is stopping
             return
         t_recv = time.time()
         try:
@@ -159,8 +159,10 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
             return k
 
         sub_features = session.declare_subscriber(ks.features_all(), zenoh.handlers.FifoChannel(FEATURES_QUEUE))
+        # the thread reads the channel (the handler), never the subscriber: undeclaring a subscriber
+        # while another thread blocks in its recv() fails ("Already borrowed")
         receiver = threading.Thread(target=receive_features, name="features", daemon=True,
-                                    args=(sub_features, core, device_of, publish, rt.rejects))
+                                    args=(sub_features.handler, core, device_of, publish, rt.rejects))
         receiver.start()
         subs = [session.declare_subscriber(ks.rollout_server_all(), safe_callback(on_bundle, rt.rejects, name="bundle")),
                 session.declare_subscriber(ks.rollout_commit(), safe_callback(on_commit, rt.rejects, name="commit")),

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "DEFAULT_SYSTEM",
+    "SettingError",
     "ROLES",
     "KeySpace",
     "ParsedKey",
@@ -58,6 +59,11 @@ ROOT = "edge"
 DEFAULT_SYSTEM = "default"
 ROLES = ("device", "server", "adapter", "router", "cli")
 
+class SettingError(ValueError):
+    """A bad setting from the user (an endpoint, a system id, the signing key or its file, a zenoh
+    config): the CLI reports it as one line, exit 2, never as an internal error."""
+
+
 _CHUNK_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 
@@ -65,7 +71,7 @@ def check_chunk(value: object, what: str) -> str:
     """``value`` as a single key chunk (no ``/``, wildcards or zenoh-reserved characters)."""
     s = str(value)
     if not _CHUNK_RE.match(s):
-        raise ValueError(f"bad {what} {value!r} for a key: use letters, digits, '_', '-', '.'")
+        raise SettingError(f"bad {what} {value!r} for a key: use letters, digits, '_', '-', '.'")
     return s
 
 

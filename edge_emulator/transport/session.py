@@ -39,6 +39,8 @@ from typing import Callable, NamedTuple
 
 import zenoh
 
+from .keys import SettingError
+
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
     "MAX_MESSAGE_BYTES",
@@ -88,18 +90,18 @@ def parse_endpoint(text: str) -> Endpoint:
     Raises ``ValueError`` with a one-line message on anything else.
     """
     if not isinstance(text, str):
-        raise ValueError(f"endpoint must be a string like 'tcp/127.0.0.1:7447', got {type(text).__name__}")
+        raise SettingError(f"endpoint must be a string like 'tcp/127.0.0.1:7447', got {type(text).__name__}")
     s = text.strip()
     m = _ENDPOINT_RE.match(s)
     if m is None:
         hint = f" (did you mean 'tcp/{s}'?)" if "/" not in s and ":" in s else ""
-        raise ValueError(f"bad endpoint {text!r}: expected PROTO/HOST:PORT, e.g. 'tcp/127.0.0.1:7447'{hint}")
+        raise SettingError(f"bad endpoint {text!r}: expected PROTO/HOST:PORT, e.g. 'tcp/127.0.0.1:7447'{hint}")
     proto = m["proto"]
     if proto not in PROTOCOLS:
-        raise ValueError(f"bad endpoint {text!r}: protocol {proto!r} not one of {'/'.join(PROTOCOLS)}")
+        raise SettingError(f"bad endpoint {text!r}: protocol {proto!r} not one of {'/'.join(PROTOCOLS)}")
     port = int(m["port"])
     if port > 65535:
-        raise ValueError(f"bad endpoint {text!r}: port {port} out of range 0..65535")
+        raise SettingError(f"bad endpoint {text!r}: port {port} out of range 0..65535")
     host = m["v6"] if m["v6"] is not None else m["host"]
     return Endpoint(proto, host, port, m["suffix"] or "")
 
@@ -133,17 +135,17 @@ class ZenohConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ValueError(f"zenoh mode must be one of {'/'.join(MODES)}, got {self.mode!r}")
+            raise SettingError(f"zenoh mode must be one of {'/'.join(MODES)}, got {self.mode!r}")
         if isinstance(self.connect, str) or isinstance(self.listen, str):
-            raise ValueError("ZenohConfig.connect / listen must be lists of endpoint strings")
+            raise SettingError("ZenohConfig.connect / listen must be lists of endpoint strings")
         for ep in [*self.connect, *self.listen]:
             parse_endpoint(ep)
         if self.connect_timeout_ms < -1:
-            raise ValueError(f"connect_timeout_ms must be >= -1 (-1 = wait forever), got {self.connect_timeout_ms}")
+            raise SettingError(f"connect_timeout_ms must be >= -1 (-1 = wait forever), got {self.connect_timeout_ms}")
         if not (0 < self.retry_init_ms <= self.retry_max_ms):
-            raise ValueError("need 0 < retry_init_ms <= retry_max_ms")
+            raise SettingError("need 0 < retry_init_ms <= retry_max_ms")
         if not 65536 <= self.max_message_bytes <= (1 << 30):
-            raise ValueError(f"max_message_bytes must be within 64 KiB .. 1 GiB, got {self.max_message_bytes}")
+            raise SettingError(f"max_message_bytes must be within 64 KiB .. 1 GiB, got {self.max_message_bytes}")
 
     def endpoints(self) -> tuple[list[str], list[str]]:
         """(connect, listen) with the mode's defaults filled in."""
@@ -170,7 +172,7 @@ def _extra_overrides(extra_json5: str) -> dict[str, object]:
     try:
         extra = zenoh.Config.from_json5(extra_json5)
     except Exception as e:  # zenoh.ZError
-        raise ValueError(f"bad extra_json5 zenoh config: {str(e).splitlines()[0]}") from None
+        raise SettingError(f"bad extra_json5 zenoh config: {str(e).splitlines()[0]}") from None
     out: dict[str, object] = {}
     _leaf_diff(json.loads(str(extra)), json.loads(str(zenoh.Config())), "", out)
     return out

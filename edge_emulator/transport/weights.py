@@ -38,6 +38,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from .envelope import WireError, decode, encode
+from .keys import SettingError
 
 __all__ = [
     "BUNDLE_FORMAT",
@@ -99,7 +100,7 @@ def _mac(key: bytes, header: str, tensors: bytes) -> bytes:
 
 def _check_key(key: Any) -> bytes:
     if not isinstance(key, (bytes, bytearray)) or len(key) < MIN_KEY_BYTES:
-        raise ValueError(f"signing key must be >= {MIN_KEY_BYTES} bytes (see load_key)")
+        raise SettingError(f"signing key must be >= {MIN_KEY_BYTES} bytes (see load_key)")
     return bytes(key)
 
 
@@ -254,12 +255,12 @@ def read_key_file(path: str | os.PathLike) -> str:
         creds = os.environ.get("CREDENTIALS_DIRECTORY")
         in_creds = bool(creds) and os.path.dirname(os.path.abspath(p)) == os.path.abspath(creds)
         if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO) and not in_creds:
-            raise ValueError(f"key file {p} is readable by others (mode {stat.S_IMODE(st.st_mode):04o}); "
+            raise SettingError(f"key file {p} is readable by others (mode {stat.S_IMODE(st.st_mode):04o}); "
                              f"chmod 600 it (or use systemd LoadCredential={CREDENTIAL_NAME}:FILE)")
         with open(p, encoding="utf-8") as fh:
             return fh.read().strip()
     except OSError as exc:
-        raise ValueError(f"cannot read key file {p}: {exc.strerror}") from None
+        raise SettingError(f"cannot read key file {p}: {exc.strerror}") from None
 
 
 def load_key(config_value: str | bytes | None = None, env_var: str = "EDGE_EMU_KEY", *,
@@ -296,7 +297,7 @@ def load_key(config_value: str | bytes | None = None, env_var: str = "EDGE_EMU_K
             warnings.warn("no weight-signing key configured; using the INSECURE built-in dev key", stacklevel=2)
             log.warning("no weight-signing key configured (%s); using the INSECURE built-in dev key", env_var)
             return INSECURE_DEV_KEY
-        raise ValueError(f"no weight-signing key: give --key-file FILE (mode 0600), systemd LoadCredential="
+        raise SettingError(f"no weight-signing key: give --key-file FILE (mode 0600), systemd LoadCredential="
                          f"{CREDENTIAL_NAME}:FILE, or set ${env_var}_FILE or ${env_var} (hex or text, >= {MIN_KEY_BYTES} bytes)")
     if isinstance(value, (bytes, bytearray)):
         key = bytes(value)
@@ -306,7 +307,7 @@ def load_key(config_value: str | bytes | None = None, env_var: str = "EDGE_EMU_K
             try:
                 key = bytes.fromhex(s[4:])
             except ValueError:
-                raise ValueError(f"weight-signing key from {source}: 'hex:' value is not valid hex") from None
+                raise SettingError(f"weight-signing key from {source}: 'hex:' value is not valid hex") from None
         elif s.startswith("text:"):
             key = s[5:].encode("utf-8")
         elif _HEX_RE.match(s):
@@ -314,5 +315,5 @@ def load_key(config_value: str | bytes | None = None, env_var: str = "EDGE_EMU_K
         else:
             key = s.encode("utf-8")
     if len(key) < MIN_KEY_BYTES:
-        raise ValueError(f"weight-signing key from {source} is {len(key)} bytes; need >= {MIN_KEY_BYTES}")
+        raise SettingError(f"weight-signing key from {source} is {len(key)} bytes; need >= {MIN_KEY_BYTES}")
     return key
