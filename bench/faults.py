@@ -13,7 +13,9 @@ times (``--seed``) within the run's phases:
   device 0's key); the disk filled once (the adapter's state directory is a small tmpfs, filled
   with a dummy file until ENOSPC, held until the adapter reports a failed write, then freed); the
   adaptation service SIGKILLed, one record of its store corrupted on disk while it is down (one
-  byte flipped in every on-disk copy of that record's feature), restarted. The adapter adapts
+  byte flipped in the feature of a record whose bytes occur once on disk: the replayed stream
+  repeats its scenes), restarted. Then and after every fault, the next one waits (bounded) until
+  the parties restarted last have recovered. The adapter adapts
   once ``--adapt-after`` complete samples are in (2 + 1 epochs): rollout 1.
 * then, in random order: a device, the server and the router SIGKILLed and restarted; a forged
   status (on device 1's key posing as the server with version 99 and frame 2**40; on the
@@ -269,30 +271,34 @@ class Faults:
         frames = sorted(snap["_complete"])
         if not frames:
             return {"skipped": "no complete sample stored yet"}
-        frame = self.rng.choice(frames)
-        device = self.rng.randrange(self.K)
+        files = [p for p in sorted(self.state.iterdir()) if p.is_file() and p.name.startswith(OFFERS_FILE)]
+        contents = {p: p.read_bytes() for p in files}
         st = OfferStore(self.state / OFFERS_FILE, self.K, self.a_in, readonly=True, max_incomplete=10 ** 7)
         try:  # (its connection: a rolled-back copy if the adapter died in the middle of a commit)
-            blob = st._conn.execute("SELECT f FROM offers WHERE frame = ? AND device = ?", (frame, device)).fetchone()[0]
+            cands = [(fr, d) for fr in frames for d in range(self.K)]
+            self.rng.shuffle(cands)
+            for frame, device in cands[:200]:
+                blob = st._conn.execute("SELECT f FROM offers WHERE frame = ? AND device = ?",
+                                        (frame, device)).fetchone()[0]
+                # the replayed stream repeats its scenes, so several records may hold the same
+                # feature: a victim whose bytes occur once on disk, so that one record is hit
+                if sum(c.count(blob) for c in contents.values()) == 1:
+                    break
+            else:
+                return {"skipped": "no record with a feature that occurs once on disk"}
         finally:
             st.close()
         hits = []
-        for p in sorted(self.state.iterdir()):
-            if not p.is_file() or not p.name.startswith(OFFERS_FILE):
-                continue
-            data = bytearray(p.read_bytes())
+        for p, data in contents.items():
             i = data.find(blob)
-            n = 0
-            while i >= 0:
+            if i >= 0:
+                data = bytearray(data)
                 data[i + len(blob) // 2] ^= 0x5A
-                n += 1
-                i = data.find(blob, i + 1)
-            if n:
                 with open(p, "r+b") as fh:
                     fh.write(bytes(data))
                     fh.flush()
                     os.fsync(fh.fileno())
-                hits.append({"file": p.name, "copies": n})
+                hits.append({"file": p.name, "offset": i + len(blob) // 2})
         self.victim = (frame, device)
         return {"frame": frame, "device": device, "flipped_in": hits}
 
