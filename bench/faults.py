@@ -13,8 +13,8 @@ times (``--seed``) within the run's phases:
   device 0's key); the disk filled once (the adapter's state directory is a small tmpfs, filled
   with a dummy file until ENOSPC, held until the adapter reports a failed write, then freed); the
   adaptation service SIGKILLed, one record of its store corrupted on disk while it is down (one
-  byte flipped in the feature of a record whose bytes occur once on disk: the replayed stream
-  repeats its scenes), restarted. Then and after every fault, the next one waits (bounded) until
+  byte flipped in that record's feature, found on disk by its bytes and its checksum: the
+  replayed stream repeats its scenes, so features recur), restarted. Then and after every fault, the next one waits (bounded) until
   the parties restarted last have recovered. The adapter adapts
   once ``--adapt-after`` complete samples are in (2 + 1 epochs): rollout 1.
 * then, in random order: a device, the server and the router SIGKILLed and restarted; a forged
@@ -278,11 +278,14 @@ class Faults:
             cands = [(fr, d) for fr in frames for d in range(self.K)]
             self.rng.shuffle(cands)
             for frame, device in cands[:200]:
-                blob = st._conn.execute("SELECT f FROM offers WHERE frame = ? AND device = ?",
-                                        (frame, device)).fetchone()[0]
-                # the replayed stream repeats its scenes, so several records may hold the same
-                # feature: a victim whose bytes occur once on disk, so that one record is hit
-                if sum(c.count(blob) for c in contents.values()) == 1:
+                blob, crc = st._conn.execute("SELECT f, crc FROM offers WHERE frame = ? AND device = ?",
+                                             (frame, device)).fetchone()
+                # the replayed stream repeats its scenes, so several records hold the same feature:
+                # the victim's is the copy followed by its own checksum (SQLite's record format: the
+                # next column, a big-endian integer of 4 or 6 bytes)
+                tail = crc.to_bytes(4 if crc < 2 ** 31 else 6, "big")
+                if sum(c.count(blob + tail) for c in contents.values()) == 1:
+                    blob = blob + tail
                     break
             else:
                 return {"skipped": "no record with a feature that occurs once on disk"}
@@ -293,12 +296,12 @@ class Faults:
             i = data.find(blob)
             if i >= 0:
                 data = bytearray(data)
-                data[i + len(blob) // 2] ^= 0x5A
+                data[i + self.a_in] ^= 0x5A  # the middle of the feature
                 with open(p, "r+b") as fh:
                     fh.write(bytes(data))
                     fh.flush()
                     os.fsync(fh.fileno())
-                hits.append({"file": p.name, "offset": i + len(blob) // 2})
+                hits.append({"file": p.name, "offset": i + self.a_in})
         self.victim = (frame, device)
         return {"frame": frame, "device": device, "flipped_in": hits}
 
