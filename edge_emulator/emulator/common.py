@@ -5,7 +5,8 @@
   session (closed on the way out), the process's liveliness token (a Python reference is kept:
   a collected token is undeclared), its status messages and its stats file.
 * Status messages: besides the key space of :mod:`edge_emulator.transport.keys`, every process
-  publishes ``edge/<sys>/status/<role>/<id>`` (kind ``status``, twice a second and on every
+  publishes ``edge/<sys>/status/<role>/<id>`` (kind ``status``, its schema in
+  :data:`edge_emulator.transport.SCHEMAS` with every other message's; twice a second and on every
   change): its state, active / staged model version, last frame, counters and refusals. The
   adaptation service reads them as the rollout's acknowledgements; ``up`` for its live table.
 * :class:`FrameClock`: frame ids come from a clock shared by all parties: frame ``n`` is
@@ -33,32 +34,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from ..transport import DictOf, KeySpace, Opt, RejectCounter, WireError, register_schema
+from ..transport import KeySpace, RejectCounter, WireError
 
 log = logging.getLogger(__name__)
-
-# --------------------------------------------------------------------------- extra schemas
-register_schema("status", {
-    "role": str,
-    "id": str,
-    "t": float,
-    "pid": int,
-    "state": str,
-    "version": int,  # active model version
-    "staged": Opt(int),  # highest verified, not yet active version
-    "staged_sha": Opt(str),
-    "frame": Opt(int),  # last frame produced / seen
-    "fps": Opt(float),
-    "counters": Opt(DictOf(int), {}),
-    "rejected": Opt(DictOf(int), {}),
-    "switched_at": Opt(float),  # unix time this party activated `version`
-    "active_sha": Opt(str),  # SHA-256 of the bundle of `version` (None for the initial version 0)
-    "t0": Opt(float),  # a device's frame clock: frame n is captured at t0 + n / fps
-    "info": Opt(dict, {}),
-})
-# the commit's signature (HMAC over its canonical JSON), a field the base schema lets through
-register_schema("commit", {"sig": Opt(bytes), "system": Opt(str), "base": Opt(str), "rollout": Opt(str)})
-register_schema("prediction", {"transport_ms": Opt(float), "mismatched": Opt(bool)})
 
 ROLE_ORDER = ("router", "server", "adapter", "device")
 

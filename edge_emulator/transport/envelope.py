@@ -307,6 +307,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "latency_ms": float,  # decision time - earliest t_capture
         "t_decision": Opt(float),
         "label": Opt(int),
+        "transport_ms": Opt(float),  # the largest device publish -> server receive of the frame's views
+        "mismatched": Opt(bool),  # a view of another model version was zeroed
     },
     # server -> anyone: link SNR estimates, dB, in device order
     "snr": {
@@ -320,6 +322,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "switch_frame": int,
         "sha256": DictOf(str),  # party ("server", "device/0", ...) -> hex digest of its bundle
         "t": Opt(float),
+        # signed (emulator.common.commit_signature: HMAC over the canonical JSON of the fields above
+        # and, when given, the deployment's system id, base checkpoint digest and rollout id)
+        "sig": Opt(bytes),
+        "system": Opt(str),
+        "base": Opt(str),
+        "rollout": Opt(str),
     },
     # adapter -> anyone: progress
     "adapter_status": {
@@ -328,6 +336,25 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "t": float,
         "progress": Opt(float),
         "detail": Opt(str),
+    },
+    # every process -> anyone, on status/<role>/<id>: its state (the rollout's acknowledgements)
+    "status": {
+        "role": str,
+        "id": str,
+        "t": float,
+        "pid": int,
+        "state": str,
+        "version": int,  # active model version
+        "staged": Opt(int),  # highest verified, not yet active version
+        "staged_sha": Opt(str),
+        "frame": Opt(int),  # last frame produced / seen
+        "fps": Opt(float),
+        "counters": Opt(DictOf(int), {}),
+        "rejected": Opt(DictOf(int), {}),
+        "switched_at": Opt(float),  # unix time this party activated `version`
+        "active_sha": Opt(str),  # SHA-256 of the bundle of `version` (None for the initial version 0)
+        "t0": Opt(float),  # a device's frame clock: frame n is captured at t0 + n / fps
+        "info": Opt(dict, {}),
     },
     # signed weight bundle (see weights.py); signature checked there
     "weights": {
