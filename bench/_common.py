@@ -232,7 +232,6 @@ class StatusWatch:
     """Latest ``status`` message of every process (``edge/<sys>/status/*/*``), with arrival times."""
 
     def __init__(self, session, system: str = "default"):
-        from edge_emulator.emulator.common import status_all
         from edge_emulator.transport import KeySpace, decode
 
         self._lock = threading.Lock()
@@ -247,7 +246,7 @@ class StatusWatch:
             with self._lock:
                 self.latest[(m["role"], m["id"])] = m
 
-        self.sub = session.declare_subscriber(status_all(KeySpace(system)), on)
+        self.sub = session.declare_subscriber(KeySpace(system).status_all(), on)
 
     def get(self, role: str, id: str = "0") -> dict | None:
         with self._lock:

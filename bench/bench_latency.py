@@ -107,7 +107,6 @@ def one_run(K: int, fps: float, seconds: float, work: Path, log_dir: Path, recei
             express: bool = False) -> dict:
     from edge_emulator.checkpoint import read_config
     from edge_emulator.config import SystemConfig
-    from edge_emulator.emulator.common import status_all
     from edge_emulator.transport import KeySpace, ZenohConfig, decode, free_port, open_session
 
     ck = make_checkpoint(work / f"ckpt-{K}", num_devices=K)
@@ -143,7 +142,7 @@ def one_run(K: int, fps: float, seconds: float, work: Path, log_dir: Path, recei
                 incomplete[0] += int(not m["complete"])
 
             s.declare_subscriber(ks.predictions(), on_pred)
-            s.declare_subscriber(status_all(ks), lambda smp: up.set())
+            s.declare_subscriber(ks.status_all(), lambda smp: up.set())
             if receiver != "server":
                 s.liveliness().declare_subscriber(ks.alive("server", "bare"), lambda smp: up.set(), history=True)
             if not up.wait(90):

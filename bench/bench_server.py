@@ -188,7 +188,6 @@ class Sink:
 
 def one_run(kind: str, K: int, P: int, rate: float, seconds: float, work: Path, log_dir: Path) -> dict:
     from edge_emulator.config import SystemConfig
-    from edge_emulator.emulator.common import status_all
     from edge_emulator.transport import KeySpace, ZenohConfig, free_port, open_session
 
     from edge_emulator.checkpoint import read_config
@@ -204,7 +203,7 @@ def one_run(kind: str, K: int, P: int, rate: float, seconds: float, work: Path, 
         sink = Sink(kind, K, ep, ck, log_dir, ctx)
         with open_session(ZenohConfig(connect=[ep])) as s:
             if kind == "server":
-                s.declare_subscriber(status_all(KeySpace("default")), sink.on_status)
+                s.declare_subscriber(KeySpace("default").status_all(), sink.on_status)
                 end = time.monotonic() + 90
                 while not sink.samples and time.monotonic() < end and sink.proc.alive():
                     time.sleep(0.1)

@@ -65,7 +65,7 @@ from _common import loadavg, machine, make_checkpoint  # noqa: E402
 import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
-from edge_emulator.emulator.common import commit_signature  # noqa: E402
+from edge_emulator.transport.weights import commit_signature  # noqa: E402
 from edge_emulator.emulator.monitor import Monitor  # noqa: E402
 from edge_emulator.emulator.procs import Child, child_env, wait_port  # noqa: E402
 from edge_emulator.transport import KeySpace, ZenohConfig, decode, encode, free_port, open_session, pack_bundle  # noqa: E402

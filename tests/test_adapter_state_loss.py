@@ -41,7 +41,8 @@ def test_after_losing_its_state_the_adapter_still_completes_the_next_rollout(tmp
     from edge_emulator.adapter.core import AdapterCore
     from edge_emulator.cache import FeatureSet
     from edge_emulator.device.core import device_state
-    from edge_emulator.emulator.common import FrameClock, commit_signature
+    from edge_emulator.emulator.common import FrameClock
+    from edge_emulator.transport.weights import commit_signature
     from edge_emulator.emulator.versioning import VersionManager
 
     base = make_system(0)

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from edge_emulator.emulator.common import commit_signature
+from edge_emulator.transport.weights import commit_signature
 from edge_emulator.emulator.procs import Child, child_env, wait_port
 from edge_emulator.transport import KeySpace, ZenohConfig, encode, free_port, open_session, pack_bundle
 

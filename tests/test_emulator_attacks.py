@@ -380,13 +380,12 @@ def _reason(fn, *a, **kw) -> str | None:
 def test_status_sender_comes_from_the_key_and_forged_reports_are_refused(adapter):
     """Device 1 (on its own key) posing as the server with version 99 and frame 2**40: refused
     and counted; the switch frame stays the adapter clock's."""
-    from edge_emulator.emulator.common import status_key_party
     from edge_emulator.transport import KeySpace
 
     core, new, clock = adapter
     ks = KeySpace("t")
     rej = RejectCounter()
-    on_status = safe_callback(lambda payload, key: core.on_status(payload, *status_key_party(ks, key)), rej)
+    on_status = safe_callback(lambda payload, key: core.on_status(payload, *ks.status_party(key)), rej)
     dev1 = f"{ks.prefix}/status/device/1"
     on_status(status("server", "0", version=99, frame=2 ** 40), dev1)
     on_status(status("device", "1", version=99), dev1)
@@ -408,7 +407,7 @@ def test_acknowledgements_carry_the_sha256_of_the_staged_bundle(adapter):
     acknowledges version v only with the SHA-256 of the bundle signed for it, staged and then
     active."""
     from edge_emulator.device.core import device_state
-    from edge_emulator.emulator.common import commit_signature
+    from edge_emulator.transport.weights import commit_signature
     from edge_emulator.emulator.versioning import VersionManager
 
     core, new, clock = adapter
@@ -520,7 +519,7 @@ def test_a_party_that_never_acknowledges_fails_the_rollout_cleanly_after_the_tim
 
 
 def test_a_party_that_never_confirms_the_switch_is_flagged_after_the_timeout(adapter):
-    from edge_emulator.emulator.common import commit_signature
+    from edge_emulator.transport.weights import commit_signature
 
     core, new, clock = adapter
     v = core.make_rollout(new, {"snr_target": [0.0] * K, "n_target": 3})

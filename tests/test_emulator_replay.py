@@ -228,7 +228,6 @@ def test_a_device_restarted_while_the_adapter_is_down_reaches_the_current_versio
     from edge_emulator.adapter.main import rollout_query_handler
     from edge_emulator.cache import FeatureSet
     from edge_emulator.checkpoint import load_checkpoint, save_checkpoint
-    from edge_emulator.emulator.common import rollout_all
     from edge_emulator.emulator.procs import Child, child_env
     from edge_emulator.transport import KeySpace, ZenohConfig, decode, free_port, open_session, safe_callback
     from edge_emulator.adapter.core import AdapterCore
@@ -282,7 +281,7 @@ def test_a_device_restarted_while_the_adapter_is_down_reaches_the_current_versio
             time.sleep(3.0)
             assert seen["version"] == 0
             # the adaptation service comes back (its queryable, its token, its status)
-            q = obs.declare_queryable(rollout_all(ks), safe_callback(rollout_query_handler(core, ks), RejectCounter()))
+            q = obs.declare_queryable(ks.rollout_all(), safe_callback(rollout_query_handler(core, ks), RejectCounter()))
             token = obs.liveliness().declare_token(ks.alive("adapter", "0"))
             t_back = time.time()
             obs.put(ks.adapter_status(), encode("adapter_status", state="committed", version=v, t=t_back),

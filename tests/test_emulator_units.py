@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from edge_emulator.config import SystemConfig
-from edge_emulator.emulator.common import FrameClock, FrameRanges, commit_signature
+from edge_emulator.emulator.common import FrameClock, FrameRanges
+from edge_emulator.transport.weights import commit_signature
 from edge_emulator.models import EdgeInferenceSystem
 from edge_emulator.transport import BundleRejected, RejectCounter, WireError, encode, pack_bundle
 
@@ -271,7 +272,6 @@ def test_adapter_rollout_persists_and_a_late_party_catches_up_through_the_querya
     from edge_emulator.adapter.core import AdapterCore
     from edge_emulator.adapter.main import rollout_query_handler
     from edge_emulator.cache import FeatureSet
-    from edge_emulator.emulator.common import rollout_all
     from edge_emulator.emulator.net import fetch
     from edge_emulator.emulator.versioning import VersionManager
     from edge_emulator.device.core import device_state
@@ -292,7 +292,7 @@ def test_adapter_rollout_persists_and_a_late_party_catches_up_through_the_querya
         # a restarted service: a fresh core over the same state directory serves the same rollout
         core2 = AdapterCore(old, src, tmp_path / "state", key=KEY, rejects=RejectCounter(), adapt_after=3)
         assert core2.state == "committed" and core2.st["published"] == 1
-        q = a.declare_queryable(rollout_all(ks), safe_callback(rollout_query_handler(core2, ks), RejectCounter()))
+        q = a.declare_queryable(ks.rollout_all(), safe_callback(rollout_query_handler(core2, ks), RejectCounter()))
         time.sleep(0.3)
         rej = RejectCounter()
         dstate = device_state(old, 1)

@@ -58,7 +58,8 @@ import torch
 from ..cache import FeatureSet
 from ..config import DEFAULT_ADAPT_AFTER
 from ..emulator.clock import ClockVote, FrameWindow
-from ..emulator.common import FrameClock, commit_signature, fsync_dir, write_json_atomic
+from ..emulator.common import FrameClock, fsync_dir, write_json_atomic
+from ..transport.weights import commit_signature
 from ..emulator.versioning import base_digest
 from ..models import EdgeInferenceSystem
 from ..transport import WireError, decode, device_party, encode, pack_bundle

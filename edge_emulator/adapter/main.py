@@ -31,7 +31,7 @@ import zenoh
 
 from ..config import DEFAULT_ADAPT_AFTER, SERVICE_BATCH_SIZE
 from ..transport import KeySpace, ZenohConfig, device_index, encode, load_key, publish_bundle, safe_callback
-from ..emulator.common import FrameClock, ProcessRuntime, limit_threads, rollout_all, status_all, status_key_party
+from ..emulator.common import FrameClock, ProcessRuntime, limit_threads
 from ..emulator.net import AliveTracker, block_publisher
 
 log = logging.getLogger(__name__)
@@ -151,14 +151,14 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
             core.on_snr(sample.payload)
 
         def on_status(sample) -> None:
-            core.on_status(sample.payload, *status_key_party(ks, sample.key_expr))
+            core.on_status(sample.payload, *ks.status_party(sample.key_expr))
 
         on_query = rollout_query_handler(core, ks)
 
         subs = [session.declare_subscriber(ks.offers_all(), safe_callback(on_offer, rt.rejects, name="offer")),
                 session.declare_subscriber(ks.snr(), safe_callback(on_snr, rt.rejects, name="snr")),
-                session.declare_subscriber(status_all(ks), safe_callback(on_status, rt.rejects, name="status"))]
-        queryable = session.declare_queryable(rollout_all(ks), safe_callback(on_query, rt.rejects, name="query"))
+                session.declare_subscriber(ks.status_all(), safe_callback(on_status, rt.rejects, name="status"))]
+        queryable = session.declare_queryable(ks.rollout_all(), safe_callback(on_query, rt.rejects, name="query"))
         alive = AliveTracker(session, ks, rt.rejects)
         rt.declare_alive()
 

@@ -13,16 +13,13 @@
   captured at ``t0 + n / fps`` (unix time; hosts need synchronised clocks, e.g. NTP), so every
   device numbers the same scene with the same id without talking to the others, and a device
   that restarts rejoins at the current frame.
-* :func:`commit_signature`: the rollout commit is signed like the weight bundles (HMAC-SHA256),
-  over its version, switch frame, bundle digests and, when given, the system id, the base
-  checkpoint's digest and the rollout id (:func:`check_commit` refuses a commit of another
-  system or base: ``wrong_system`` / ``wrong_base``).
+* The keys (status ones included) are :class:`~edge_emulator.transport.KeySpace`'s; every message
+  schema is in :data:`edge_emulator.transport.SCHEMAS`; the signing of bundles and commits in
+  :mod:`edge_emulator.transport.weights`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import json
 import logging
 import math
@@ -41,64 +38,7 @@ log = logging.getLogger(__name__)
 ROLE_ORDER = ("router", "server", "adapter", "device")
 
 
-def status_key(ks: KeySpace, role: str, pid: str) -> str:
-    return f"{ks.prefix}/status/{role}/{pid}"
-
-
-def status_all(ks: KeySpace) -> str:
-    return f"{ks.prefix}/status/*/*"
-
-
-def status_key_party(ks: KeySpace, key: object) -> tuple[str, str]:
-    """``(role, id)`` of a status key ``edge/<sys>/status/<role>/<id>``: who may publish on it
-    (the router's ACL), hence who sent it. ``WireError("bad_key")`` for any other key."""
-    from ..transport.keys import ROLES, check_chunk
-
-    parts = str(key).split("/")
-    if len(parts) != 5 or "/".join(parts[:3]) != f"{ks.prefix}/status" or parts[3] not in ROLES:
-        raise WireError("bad_key", f"not a status key: {str(key)!r:.120}")
-    try:
-        check_chunk(parts[4], "process id")
-    except ValueError as exc:
-        raise WireError("bad_key", str(exc)) from None
-    return parts[3], parts[4]
-
-
-def rollout_all(ks: KeySpace) -> str:
-    return f"{ks.prefix}/rollout/**"
-
-
-# --------------------------------------------------------------------------- signing
-def _commit_doc(version: int, switch_frame: int, sha256: dict[str, str], context: dict[str, str | None]) -> bytes:
-    doc = {"version": version, "switch_frame": switch_frame, "sha256": sha256}
-    doc.update({k: v for k, v in context.items() if v is not None})
-    return json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
-
-
-def commit_signature(key: bytes, version: int, switch_frame: int, sha256: dict[str, str], *,
-                     system: str | None = None, base: str | None = None, rollout: str | None = None) -> bytes:
-    doc = _commit_doc(version, switch_frame, sha256, {"system": system, "base": base, "rollout": rollout})
-    return hmac.new(key, b"edge-emulator/commit/v1\x00" + doc, hashlib.sha256).digest()
-
-
-def check_commit(msg: dict[str, Any], key: bytes, *, system: str | None = None, base: str | None = None) -> None:
-    """Raise WireError unless the decoded commit carries a valid signature (and, when given,
-    names this ``system`` id and ``base`` checkpoint digest)."""
-    sig = msg.get("sig")
-    if not isinstance(sig, (bytes, bytearray)):
-        raise WireError("no_signature", "commit is not signed")
-    if msg["version"] < 0 or msg["switch_frame"] < 0:
-        raise WireError("bad_commit", "negative version or switch frame")
-    good = commit_signature(key, msg["version"], msg["switch_frame"], dict(msg["sha256"]), system=msg.get("system"),
-                            base=msg.get("base"), rollout=msg.get("rollout"))
-    if not hmac.compare_digest(good, bytes(sig)):
-        raise WireError("bad_signature", "commit HMAC mismatch: wrong key or tampered commit")
-    if system is not None and msg.get("system") != system:
-        raise WireError("wrong_system", f"commit is for system {msg.get('system')!r:.40}, this is {system!r}")
-    if base is not None and msg.get("base") != base:
-        raise WireError("wrong_base", "commit was made for another base checkpoint")
-
-
+# --------------------------------------------------------------------------- checks
 def finite(x: float, what: str) -> float:
     if not math.isfinite(x):
         raise WireError("non_finite", f"{what} is not finite")
@@ -276,7 +216,7 @@ class ProcessRuntime:
         import zenoh
 
         self.session = session
-        self._status_pub = session.declare_publisher(status_key(self.ks, self.role, self.id),
+        self._status_pub = session.declare_publisher(self.ks.status(self.role, self.id),
                                                      congestion_control=zenoh.CongestionControl.BLOCK)
         if self.status_fn is not None:
             self.start_status_thread()

@@ -22,7 +22,6 @@ from typing import Any, Callable
 import numpy as np
 
 from ..transport import KeySpace, RejectCounter, WireError, decode, safe_callback
-from .common import status_all, status_key_party
 from .net import AliveTracker
 
 
@@ -56,7 +55,7 @@ class Monitor:
             session.declare_subscriber(ks.predictions(), safe_callback(self._on_pred, self.rejects, name="predictions")),
             session.declare_subscriber(ks.snr(), safe_callback(self._on_snr, self.rejects, name="snr")),
             session.declare_subscriber(ks.adapter_status(), safe_callback(self._on_adapter, self.rejects, name="adapter")),
-            session.declare_subscriber(status_all(ks), safe_callback(self._on_status, self.rejects, name="status")),
+            session.declare_subscriber(ks.status_all(), safe_callback(self._on_status, self.rejects, name="status")),
         ]
         self.alive = AliveTracker(session, ks, self.rejects, on_change=self._on_alive)
 
@@ -97,7 +96,7 @@ class Monitor:
 
     def _on_status(self, sample) -> None:
         m = decode(sample.payload, "status")
-        who = status_key_party(self.ks, sample.key_expr)  # the sender is the key's, not the payload's
+        who = self.ks.status_party(sample.key_expr)  # the sender is the key's, not the payload's
         if (m["role"], m["id"]) != who:
             raise WireError("status_mismatch", f"status of {m['role']}/{m['id']} on {who[0]}/{who[1]}'s key")
         with self._lock:

@@ -44,7 +44,8 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from ..transport import BundleRejected, WireError, decode, state_digest, unpack_bundle
-from .common import check_commit, write_json_atomic
+from ..transport.weights import check_commit
+from .common import write_json_atomic
 
 log = logging.getLogger(__name__)
 

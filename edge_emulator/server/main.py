@@ -27,7 +27,7 @@ import zenoh
 
 from ..transport import KeySpace, WireError, ZenohConfig, device_index, encode, load_key, safe_callback
 from ..transport.fastwire import PredictionEncoder
-from ..emulator.common import FrameClock, ProcessRuntime, limit_threads, status_key_party
+from ..emulator.common import FrameClock, ProcessRuntime, limit_threads
 from ..emulator.net import AliveTracker, RolloutPoller, block_publisher, fetch
 
 log = logging.getLogger(__name__)
@@ -127,7 +127,7 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
             core.vm.on_commit(sample.payload)
 
         def on_device_status(sample) -> None:
-            role, pid = status_key_party(ks, sample.key_expr)
+            role, pid = ks.status_party(sample.key_expr)
             if role != "device" or not pid.isdigit():
                 raise WireError("bad_key", f"not a device status key: {sample.key_expr}")
             core.on_device_status(sample.payload, int(pid))
@@ -166,7 +166,7 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
         receiver.start()
         subs = [session.declare_subscriber(ks.rollout_server_all(), safe_callback(on_bundle, rt.rejects, name="bundle")),
                 session.declare_subscriber(ks.rollout_commit(), safe_callback(on_commit, rt.rejects, name="commit")),
-                session.declare_subscriber(f"{ks.prefix}/status/device/*",
+                session.declare_subscriber(ks.status_all("device"),
                                            safe_callback(on_device_status, rt.rejects, name="device status"))]
         alive = AliveTracker(session, ks, rt.rejects, on_change=on_alive)
         fetch(session, ks.rollout_server_all(), lambda p, k: safe_callback(lambda: core.vm.on_bundle(p), rt.rejects)())

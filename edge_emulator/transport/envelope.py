@@ -322,7 +322,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "switch_frame": int,
         "sha256": DictOf(str),  # party ("server", "device/0", ...) -> hex digest of its bundle
         "t": Opt(float),
-        # signed (emulator.common.commit_signature: HMAC over the canonical JSON of the fields above
+        # signed (transport.weights.commit_signature: HMAC over the canonical JSON of the fields above
         # and, when given, the deployment's system id, base checkpoint digest and rollout id)
         "sig": Opt(bytes),
         "system": Opt(str),

@@ -15,6 +15,7 @@ key expression                              publisher  envelope kind   meaning
 ``edge/<sys>/rollout/commit``               adapter    commit          "switch to <version> at frame N"
 ``edge/<sys>/alive/<role>/<id>``            anyone     (token)         liveliness token of a process
 ``edge/<sys>/adapter/status``               adapter    adapter_status  adaptation progress / state
+``edge/<sys>/status/<role>/<id>``            that party status          its state, versions, counters (acks)
 ==========================================  =========  ==============  =====================================
 
 ``<k>`` is the device index (0..K-1), ``<version>`` a non-negative integer, ``<role>`` one of
@@ -150,6 +151,35 @@ class KeySpace:
 
     def adapter_status(self) -> str:
         return f"{self.prefix}/adapter/status"
+
+    def rollout_all(self) -> str:
+        """Everything under ``rollout/`` (the adapter's queryable: bundles and the latest commit)."""
+        return f"{self.prefix}/rollout/**"
+
+    # status messages: every process on its own key (who may publish there is the ACL's business)
+    def status(self, role: str, id: object) -> str:
+        if role not in ROLES:
+            raise ValueError(f"role must be one of {'/'.join(ROLES)}, got {role!r}")
+        return f"{self.prefix}/status/{role}/{check_chunk(id, 'process id')}"
+
+    def status_all(self, role: str | None = None) -> str:
+        if role is None:
+            return f"{self.prefix}/status/*/*"
+        if role not in ROLES:
+            raise ValueError(f"role must be one of {'/'.join(ROLES)}, got {role!r}")
+        return f"{self.prefix}/status/{role}/*"
+
+    def status_party(self, key: object) -> tuple[str, str]:
+        """``(role, id)`` of a status key ``edge/<sys>/status/<role>/<id>``: who may publish on it
+        (the router's ACL), hence who sent it. ``WireError("bad_key")`` for any other key."""
+        from .envelope import WireError
+
+        parts = str(key).split("/")
+        if len(parts) != 5 or "/".join(parts[:3]) != f"{self.prefix}/status" or parts[3] not in ROLES:
+            raise WireError("bad_key", f"not a status key: {str(key)!r:.120}")
+        if not _CHUNK_RE.match(parts[4]):
+            raise WireError("bad_key", f"bad process id {parts[4]!r:.40} in a status key")
+        return parts[3], parts[4]
 
     # liveliness
     def alive(self, role: str, id: object) -> str:

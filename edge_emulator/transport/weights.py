@@ -317,3 +317,34 @@ def load_key(config_value: str | bytes | None = None, env_var: str = "EDGE_EMU_K
     if len(key) < MIN_KEY_BYTES:
         raise SettingError(f"weight-signing key from {source} is {len(key)} bytes; need >= {MIN_KEY_BYTES}")
     return key
+
+
+# --------------------------------------------------------------------------- commits
+def _commit_doc(version: int, switch_frame: int, sha256: dict[str, str], context: dict[str, str | None]) -> bytes:
+    doc = {"version": version, "switch_frame": switch_frame, "sha256": sha256}
+    doc.update({k: v for k, v in context.items() if v is not None})
+    return json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
+
+
+def commit_signature(key: bytes, version: int, switch_frame: int, sha256: dict[str, str], *,
+                     system: str | None = None, base: str | None = None, rollout: str | None = None) -> bytes:
+    doc = _commit_doc(version, switch_frame, sha256, {"system": system, "base": base, "rollout": rollout})
+    return hmac.new(key, b"edge-emulator/commit/v1\x00" + doc, hashlib.sha256).digest()
+
+
+def check_commit(msg: dict[str, Any], key: bytes, *, system: str | None = None, base: str | None = None) -> None:
+    """Raise WireError unless the decoded commit carries a valid signature (and, when given,
+    names this ``system`` id and ``base`` checkpoint digest)."""
+    sig = msg.get("sig")
+    if not isinstance(sig, (bytes, bytearray)):
+        raise WireError("no_signature", "commit is not signed")
+    if msg["version"] < 0 or msg["switch_frame"] < 0:
+        raise WireError("bad_commit", "negative version or switch frame")
+    good = commit_signature(key, msg["version"], msg["switch_frame"], dict(msg["sha256"]), system=msg.get("system"),
+                            base=msg.get("base"), rollout=msg.get("rollout"))
+    if not hmac.compare_digest(good, bytes(sig)):
+        raise WireError("bad_signature", "commit HMAC mismatch: wrong key or tampered commit")
+    if system is not None and msg.get("system") != system:
+        raise WireError("wrong_system", f"commit is for system {msg.get('system')!r:.40}, this is {system!r}")
+    if base is not None and msg.get("base") != base:
+        raise WireError("wrong_base", "commit was made for another base checkpoint")
