@@ -76,6 +76,12 @@ def check_chunk(value: object, what: str) -> str:
     return s
 
 
+def _role(role: str) -> str:
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {'/'.join(ROLES)}, got {role!r}")
+    return role
+
+
 def _index(value: object, what: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise ValueError(f"{what} must be a non-negative int, got {value!r}")
@@ -158,16 +164,12 @@ class KeySpace:
 
     # status messages: every process on its own key (who may publish there is the ACL's business)
     def status(self, role: str, id: object) -> str:
-        if role not in ROLES:
-            raise ValueError(f"role must be one of {'/'.join(ROLES)}, got {role!r}")
-        return f"{self.prefix}/status/{role}/{check_chunk(id, 'process id')}"
+        return f"{self.prefix}/status/{_role(role)}/{check_chunk(id, 'process id')}"
 
     def status_all(self, role: str | None = None) -> str:
         if role is None:
             return f"{self.prefix}/status/*/*"
-        if role not in ROLES:
-            raise ValueError(f"role must be one of {'/'.join(ROLES)}, got {role!r}")
-        return f"{self.prefix}/status/{role}/*"
+        return f"{self.prefix}/status/{_role(role)}/*"
 
     def status_party(self, key: object) -> tuple[str, str]:
         """``(role, id)`` of a status key ``edge/<sys>/status/<role>/<id>``: who may publish on it
@@ -183,16 +185,12 @@ class KeySpace:
 
     # liveliness
     def alive(self, role: str, id: object) -> str:
-        if role not in ROLES:
-            raise ValueError(f"role must be one of {'/'.join(ROLES)}, got {role!r}")
-        return f"{self.prefix}/alive/{role}/{check_chunk(id, 'process id')}"
+        return f"{self.prefix}/alive/{_role(role)}/{check_chunk(id, 'process id')}"
 
     def alive_all(self, role: str | None = None) -> str:
         if role is None:
             return f"{self.prefix}/alive/*/*"
-        if role not in ROLES:
-            raise ValueError(f"role must be one of {'/'.join(ROLES)}, got {role!r}")
-        return f"{self.prefix}/alive/{role}/*"
+        return f"{self.prefix}/alive/{_role(role)}/*"
 
     def everything(self) -> str:
         return f"{self.prefix}/**"
