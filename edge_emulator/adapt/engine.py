@@ -57,7 +57,7 @@ class Step(NamedTuple):
     z_s: Tensor  # [M, B, K, a_out] received source features
     z_t: Tensor
     y_s: Tensor  # [M, B]
-    x_t: Tensor  # [M, B, K, a_in] target features (what a teacher sees)
+    x_t: Tensor  # [M, K, B, a_in] target features, device-major (what a teacher sees: StackedHeads' layout)
 
 
 # loss(step) -> (per-model loss [M], {name: per-model detached value [M]})
@@ -81,6 +81,32 @@ class IndexStream:
         allidx = torch.cat(parts)
         self.buf = allidx[count:]
         return allidx[:count]
+
+
+class FeaturePool:
+    """The cached source and target features of one training, device-major and gathered in one go.
+
+    The compressors' batched product wants model m's batch for device k as one contiguous
+    ``[2B, a_in]`` block (source rows, then target rows). The pool holds both sets as
+    ``[K * (n_s + n_t), a_in]`` (device k's rows at ``k * (n_s + n_t)``), so a step's whole input
+    ``[M, K, 2B, a_in]`` is one ``index_select``: no per-set gather, no concatenation, no transpose.
+    """
+
+    def __init__(self, src_x: Tensor, tgt_x: Tensor, device: str = "cpu") -> None:
+        self.n_s, self.k = int(src_x.shape[0]), int(src_x.shape[1])
+        both = torch.cat([src_x, tgt_x], 0).transpose(0, 1).contiguous()  # [K, N, a_in]
+        self.n = int(both.shape[1])
+        self.flat = both.view(self.k * self.n, -1).to(device)
+        self.offsets = (torch.arange(self.k) * self.n).view(1, 1, self.k, 1).to(device)
+
+    def rows(self, idx_s: Tensor, idx_t: Tensor) -> Tensor:
+        """Row indices ``[steps, M, K, 2B]`` of the batches ``idx_s, idx_t [steps, M, B]``."""
+        idx = torch.cat([idx_s, idx_t + self.n_s], -1).to(self.flat.device)
+        return self.offsets + idx.unsqueeze(2)
+
+    def take(self, rows: Tensor) -> Tensor:
+        """``rows [M, K, 2B]`` -> features ``[M, K, 2B, a_in]``."""
+        return self.flat.index_select(0, rows.reshape(-1)).view(*rows.shape, -1)
 
 
 def _per_model_clip(params: Sequence[Tensor], m: int, max_norm: float) -> Tensor:
@@ -129,7 +155,7 @@ def train_stacked(heads: StackedHeads, source, target: UnlabeledSet, *, pools: S
     tgt_streams = [IndexStream(torch.arange(len(target)), s + 7919) for s in seeds]
     noise_gens = [torch.Generator().manual_seed(int(s) + 104729) for s in seeds]
     histories: list[list[dict]] = [[] for _ in range(m)]
-    src_x, tgt_x = (heads.prepare(source.x), heads.prepare(target.x)) if extractor is None else (None, None)
+    pool = FeaturePool(heads.prepare(source.x), heads.prepare(target.x), device) if extractor is None else None
     for e in range(schedule.epochs):
         for g, b in zip(opt.param_groups, base_lrs):
             g["lr"] = annealed_lr(b, e, schedule.epochs)
@@ -141,17 +167,20 @@ def train_stacked(heads: StackedHeads, source, target: UnlabeledSet, *, pools: S
         t0 = time.perf_counter()
         idx_s = torch.stack([st.take(steps * bs).view(steps, bs) for st in src_streams], 1)  # [steps, M, B]
         idx_t = torch.stack([st.take(steps * bs).view(steps, bs) for st in tgt_streams], 1)
+        rows_all = pool.rows(idx_s, idx_t) if pool is not None else None
+        ys = source.y[idx_s].to(device)
         sums: dict[str, Tensor] = {}
         correct = torch.zeros(m, dtype=torch.long)
         for t in range(steps):
-            y_s = source.y[idx_s[t]].to(device)
-            if extractor is None:
-                x_s, x_t = src_x[idx_s[t]].to(device), tgt_x[idx_t[t]].to(device)
+            y_s = ys[t]
+            if pool is not None:
+                h = pool.take(rows_all[t])
             else:
                 x_s = _extract(extractor, source.batch(idx_s[t, 0])[0].to(device))
                 x_t = _extract(extractor, target.batch(idx_t[t, 0]).to(device))
-            logits, z_hat = heads(torch.cat([x_s, x_t], 1), nv, noise_gens, prepared=extractor is None)
-            step = Step(e, logits[:, :bs], logits[:, bs:], z_hat[:, :bs], z_hat[:, bs:], y_s, x_t)
+                h = torch.cat([x_s, x_t], 1).transpose(1, 2)
+            logits, z_hat = heads(h, nv, noise_gens, prepared=extractor is None)
+            step = Step(e, logits[:, :bs], logits[:, bs:], z_hat[:, :bs], z_hat[:, bs:], y_s, h[:, :, bs:])
             loss, parts = loss_fn(step)
             opt.zero_grad(set_to_none=True)
             loss.sum().backward()

@@ -116,15 +116,18 @@ class StackedHeads(nn.Module):
         depend on the model (no per-model standardisation): ReLU(f) of eq. 2."""
         return f if self.norm_enabled else torch.relu(f)
 
-    def encode(self, f: Tensor, prepared: bool = False) -> Tensor:
-        """Features ``[M, B, K, a_in]`` -> channel inputs ``z [M, B, K, a_out]`` (eq. 2).
+    def encode(self, h: Tensor, prepared: bool = False) -> Tensor:
+        """Device-major features ``h [M, K, n, a_in]`` -> channel inputs ``z [M, n, K, a_out]`` (eq. 2).
 
-        ``prepared``: ``f`` already went through :meth:`prepare`."""
-        m, b, k, a = f.shape
+        Device-major because that is the layout of the compressors' batched product (one
+        ``[n, a_in] x [a_in, a_out]`` per model and device): the engine gathers its batches into
+        it directly. ``prepared``: ``h`` already went through :meth:`prepare`."""
+        m, k, n, a = h.shape
         if self.norm_enabled:
-            f = (f - self.f_mean.unsqueeze(1)) / self.f_std.unsqueeze(1)
-        h = (f if prepared and not self.norm_enabled else torch.relu(f)).transpose(1, 2).reshape(m * k, b, a)
-        z = self.compress(h).view(m, k, b, self.a_out).transpose(1, 2)
+            h = (h - self.f_mean.unsqueeze(2)) / self.f_std.unsqueeze(2)
+        if not (prepared and not self.norm_enabled):
+            h = torch.relu(h)
+        z = self.compress(h.reshape(m * k, n, a)).view(m, k, n, self.a_out).transpose(1, 2)
         z = normalize_power(z)
         return torch.tanh(z) if self.digital else z
 
@@ -143,9 +146,10 @@ class StackedHeads(nn.Module):
         """``[M, B, K, a_out]`` -> logits ``[M, B, C]`` (eq. 4)."""
         return self.out(torch.relu(self.hidden(z_hat.flatten(2))))
 
-    def forward(self, f: Tensor, noise_var: Tensor, generators: Sequence[torch.Generator],
+    def forward(self, h: Tensor, noise_var: Tensor, generators: Sequence[torch.Generator],
                 prepared: bool = False) -> tuple[Tensor, Tensor]:
-        z_hat = self.link(self.encode(f, prepared), noise_var, generators)
+        """Device-major features ``h [M, K, n, a_in]`` -> (logits ``[M, n, C]``, received ``z_hat [M, n, K, a_out]``)."""
+        z_hat = self.link(self.encode(h, prepared), noise_var, generators)
         return self.decode(z_hat), z_hat
 
 
