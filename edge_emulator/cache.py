@@ -4,8 +4,9 @@ With a frozen E_SRE, f^k = E_SRE(x^k) (eq. 1) does not change during training, s
 feature is computed once and stored. Training the compressors and decoder afterwards costs no
 backbone pass.
 
-A cache entry is keyed by everything that changes f: the dataset (its resolved root and the
-relative path, size and mtime of every image in the domain), the domain, the backbone, the
+A cache entry is keyed by everything that changes f: the dataset (the relative path, label and
+SHA-256 of the content of every image in the domain; not its location or modification times, so a
+copied, moved or re-synced dataset hits the cache and an edited image misses it), the domain, the backbone, the
 weights actually loaded, the scene and view geometry, K, a per-class limit and the layout
 version. A changed key recomputes. Each entry is a safetensors file (features float16
 [N, K, a_in], labels int64 [N]) plus a JSON sidecar holding the key, the file list and the
@@ -30,7 +31,7 @@ from .config import write_json
 from .models.extractor import sha256_file
 
 log = logging.getLogger(__name__)
-CACHE_LAYOUT_VERSION = 1
+CACHE_LAYOUT_VERSION = 2  # 2: keyed by image content instead of root + mtime
 
 
 def default_cache_dir() -> Path:
@@ -77,15 +78,21 @@ def select_samples(samples: list[tuple[Path, int]], max_per_class: int | None) -
     return out
 
 
+def _content_digest(path: Path) -> str:
+    """SHA-256 of a file's bytes (PACS, 9,991 images / 203 MB: about a second)."""
+    with open(path, "rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest() if hasattr(hashlib, "file_digest") else \
+            hashlib.sha256(fh.read()).hexdigest()
+
+
 def cache_key(root: Path, domain: str, samples: list[tuple[Path, int]], *, backbone: str, weights_id: str,
               image_size: int, view_size: int, num_views: int, max_per_class: int | None) -> tuple[str, dict]:
     root = Path(root).resolve()
     files = hashlib.sha256()
     for p, y in samples:
-        st = os.stat(p)
-        files.update(f"{os.path.relpath(p, root)}|{y}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+        files.update(f"{os.path.relpath(p, root)}|{y}|{_content_digest(p)}\n".encode())
     desc = {
-        "layout": CACHE_LAYOUT_VERSION, "root": str(root), "domain": domain, "files": files.hexdigest(),
+        "layout": CACHE_LAYOUT_VERSION, "domain": domain, "files": files.hexdigest(),
         "n_files": len(samples), "backbone": backbone, "weights": weights_id, "image_size": image_size,
         "view_size": view_size, "num_views": num_views, "max_per_class": max_per_class,
     }

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import shutil
 
 import pytest
@@ -64,9 +65,23 @@ def test_a_changed_image_recomputes(data, tmp_path):
     cache, ex = FeatureCache(tmp_path / "c"), CountingExtractor()
     _get(cache, data, ex)
     path, _ = data.samples("render")[0]
-    os.utime(path, ns=(1, 1))
+    raw = bytearray(Path(path).read_bytes())
+    raw[-1] ^= 0x01  # one bit of one image
+    Path(path).write_bytes(bytes(raw))
     before = ex.views
     assert not _get(cache, MultiDomainImageFolder(data.root), ex).from_cache and ex.views > before
+
+
+def test_a_copied_or_touched_dataset_hits_the_cache(data, tmp_path):
+    """The key is the images' content: new modification times or another location change nothing."""
+    cache, ex = FeatureCache(tmp_path / "c"), CountingExtractor()
+    _get(cache, data, ex)
+    before = ex.views
+    copy = tmp_path / "copied"
+    shutil.copytree(data.root, copy)  # new mtimes, new root
+    for path, _ in MultiDomainImageFolder(copy).samples("render"):
+        os.utime(path, ns=(1, 1))
+    assert _get(cache, MultiDomainImageFolder(copy), ex).from_cache and ex.views == before
 
 
 def test_a_damaged_entry_is_detected_and_rebuilt(data, tmp_path):
