@@ -29,6 +29,16 @@
   :func:`edge_emulator.pipeline.domain_features`);
 * once ``adapt_after`` complete target samples are in, runs DASEIN (:func:`.dasein.adapt_system`:
   step 1, then step 2 at the target SNR: the one configured, else the edge server's estimate);
+* adapts again by itself (:mod:`.drift`, :mod:`.rounds`): once a version is live, a channel
+  drift (a link's SNR estimate moved beyond its threshold for the hold time) starts a step-2-only
+  round (KD from the live version's teacher at the new SNRs, on the stored samples); a domain
+  drift (the server's health signals against the version's reference) restarts the collection
+  (the store is cleared, the state is ``collecting`` again, so the devices offer again) and runs
+  full DASEIN on the fresh samples. Rounds never overlap (one pending request); each is recorded
+  in ``state.json`` (``rounds``: number, trigger, inputs, version, start / end, outcome). A round
+  whose lowest target SNR falls below the CR policy's threshold rolls out a larger CR
+  (:class:`.rounds.CrPolicy`: full DASEIN at that CR, new compressor and decoder shapes, whose
+  ``a_out`` the bundles' signed meta carries);
 * turns the adapted system into one versioned rollout: a signed bundle per device (its
   compressor) and one for the server (the decoder), persisted under ``state_dir/rollout/v<N>/``,
   and a signed commit naming the switch frame and every bundle's SHA-256.
@@ -63,6 +73,8 @@ from ..transport.weights import commit_signature
 from ..emulator.versioning import base_digest
 from ..models import EdgeInferenceSystem
 from ..transport import WireError, decode, device_party, encode, pack_bundle
+from .drift import ChannelDetector, DomainDetector, DriftConfig, DriftState
+from .rounds import CrPolicy, RoundScheduler, Trigger, symbols_per_frame
 from .store import LEGACY_FILE, OFFERS_FILE, OfferStore, StoreFull, StoreWriteError
 
 log = logging.getLogger(__name__)
@@ -101,7 +113,8 @@ class AdapterCore:
                  fsync: bool = True, clock: FrameClock | None = None, frame_window_s: float = 30.0,
                  max_samples: int | None = None, max_incomplete: int = 1024,
                  incomplete_max_age_s: float = 120.0, system_id: str = "default",
-                 skew_warn_s: float = SKEW_WARN_S) -> None:
+                 skew_warn_s: float = SKEW_WARN_S, drift: DriftConfig | None = None,
+                 cr_policy: CrPolicy | None = None) -> None:
         self.system = system
         # what every bundle and commit is bound to: this deployment's system id and base checkpoint
         self.system_id = system_id
@@ -139,7 +152,15 @@ class AdapterCore:
         self.snr_est: list[float] | None = None
         self.snr_est_t = 0.0
         self.progress = 0.0
+        # continuous adaptation: off unless given (one round, as before); the process turns it on
+        self.drift = drift if drift is not None else DriftConfig(enabled=False)
+        self.cr_policy = cr_policy if cr_policy is not None else CrPolicy(enabled=False)
+        self.channel = ChannelDetector(self.K, self.drift)
+        self.domain = DomainDetector(self.drift)
+        self.health: dict | None = None  # the edge server's last health report
         self.st = self._load_state()
+        self.sched = RoundScheduler(self.st["rounds"], self.st.get("pending_round"))
+        self.teacher = self._load_teacher(self.st["version"])
 
     # -- persisted state ---------------------------------------------------------------------
     def _load_state(self) -> dict[str, Any]:
@@ -153,13 +174,24 @@ class AdapterCore:
                 os.replace(p, aside)
                 log.warning("adapter state %s unreadable (%s; kept as %s); starting fresh (offers are kept, "
                             "and no version in %s is used again)", p, exc, aside.name, self.state_dir / "rollout")
+        st.setdefault("rounds", [])
         if st["state"] == "training":  # killed while training: train again from the stored samples
-            st["state"] = "collecting"
+            r = st["rounds"][-1] if st["rounds"] and st["rounds"][-1].get("outcome") == "running" else None
+            if r is not None and r.get("trigger") == Trigger.CHANNEL.value and st["version"] > 0:
+                # a channel round: back to the live version, the round asked for again
+                r.update(outcome="interrupted", ended_at=time.time())
+                st["state"] = "committed"
+                st["pending_round"] = {"trigger": r["trigger"], "t": time.time(), "reason": "restarted mid-round",
+                                       "snr_db": (r.get("inputs") or {}).get("snr_db")}
+            else:
+                st["state"] = "collecting"
         st["rollouts"] = {int(v): r for v, r in st.get("rollouts", {}).items()}
         return st
 
     def save(self) -> None:
         """Persist the state (file and directory fsynced: a published version is never forgotten)."""
+        if hasattr(self, "sched"):
+            self.st["pending_round"] = self.sched.pending
         write_json_atomic(self.state_dir / "state.json", {**self.st, "rollouts": {str(v): r for v, r in self.st["rollouts"].items()}},
                           fsync=self.fsync)
 
@@ -198,6 +230,9 @@ class AdapterCore:
             raise WireError("implausible_frame", f"negative frame id {frame}")
         if not 0 <= version <= self.st["published"]:
             raise WireError("unknown_version", f"model version {version} was never published")
+        if frame < self.st.get("collect_from", 0):
+            raise WireError("stale_offer", f"offer of frame {frame}: the collection restarted at frame "
+                            f"{self.st['collect_from']} (a domain drift)")
         win = self.clock()
         if win is not None:
             now = time.time()
@@ -257,6 +292,9 @@ class AdapterCore:
                     raise WireError("implausible_frame", f"{key_role}/{key_id} reports frame {msg['frame']}, "
                                     f"the clock is at {cur}")
         if key_role == "server":  # the transport latency it measures sizes the switch margin
+            h = (msg.get("info") or {}).get("health")
+            if isinstance(h, dict):
+                self.on_health(h, now)
             p90 = ((msg.get("info") or {}).get("transport_ms") or {}).get("p90")
             if isinstance(p90, (int, float)) and math.isfinite(p90) and 0 <= p90 <= 1000 * MAX_MARGIN_S:
                 self._transport_p90_s = p90 / 1000.0
@@ -360,9 +398,153 @@ class AdapterCore:
                 vals = sorted(h[k] for h in self._snr_hist if not math.isnan(h[k]))
                 med.append(vals[len(vals) // 2] if vals else float("nan"))
             self.snr_est, self.snr_est_t = med, time.time()
+            if self.watching():
+                self.channel.update(clamped, time.time())
+
+    def on_health(self, health: dict, now: float | None = None) -> None:
+        """The edge server's health of the live version's predictions (its status, ``info.health``)."""
+        now = time.time() if now is None else now
+        with self._lock:
+            self.health = dict(health)
+            if self.watching():
+                self.domain.update(health, self.st["version"], now,
+                                   channel_quiet=self.channel.state is DriftState.STABLE)
+
+    def watching(self) -> bool:
+        """Whether the drift detectors run: enabled, and a version from a round is live."""
+        return self.drift.enabled and self.st["version"] > 0
 
     def ready(self) -> bool:
-        return self.state == "collecting" and self.st["version"] == 0 and self.store.num_complete >= self.adapt_after
+        """The samples a round collects for are in: the initial round, or a domain round's fresh ones."""
+        return (self.state == "collecting" and self.store.num_complete >= self.adapt_after
+                and (self.st["version"] == 0 or self.st.get("collect_for") == Trigger.DOMAIN.value))
+
+    # -- rounds ------------------------------------------------------------------------------
+    def poll_rounds(self, now: float | None = None) -> dict | None:
+        """Turn a detector's DRIFTED into a round request, and start the pending one when no round
+        is open and the live version is settled (``committed``, or ``failed`` with a version live).
+        Returns the round started, if any (the caller starts training for a channel round)."""
+        now = time.time() if now is None else now
+        with self._lock:
+            ch, dom = self.channel.state, self.domain.state
+        if ch is DriftState.DRIFTED:
+            snr = self.channel.current()
+            links = self.channel.drifted_links()
+            how = self.sched.request(Trigger.CHANNEL, now, f"links {[k + 1 for k in links]} moved beyond "
+                                     f"{[round(self.channel.thr[k], 2) for k in links]} dB", snr)
+            log.info("channel drift on links %s (SNR now %s): round %s", [k + 1 for k in links], snr, how)
+            self.channel.reset()  # its next reference: the level the links are at now
+            self.save()
+        if dom is DriftState.DRIFTED:
+            votes = self.domain.votes or {}
+            how = self.sched.request(Trigger.DOMAIN, now, "health beyond the reference: "
+                                     + ", ".join(k for k, v in votes.items() if v))
+            log.info("domain drift (%s): round %s", votes, how)
+            self.domain.reset()
+            self.save()
+        if self.st["version"] == 0 or self.state not in ("committed", "failed"):
+            return None
+        req = self.sched.take()
+        return self.begin_round(req, now) if req is not None else None
+
+    def _round_inputs(self, snr: list[float], where: str, n: int | None, step: str, cr: float) -> dict:
+        from ..config import SystemConfig
+
+        c = SystemConfig.from_dict({**self.cfg.to_dict(), "cr": cr})
+        return {"snr_db": [round(float(x), 2) for x in snr], "snr_from": where, "n_target": n, "step": step,
+                "cr": cr, "a_out": c.a_out, "symbols_per_frame": symbols_per_frame(c, c.a_out)}
+
+    def live_cr(self) -> float:
+        v = self.st["version"]
+        return float(self.st["rollouts"].get(v, {}).get("cr", self.cfg.cr)) if v else float(self.cfg.cr)
+
+    def begin_round(self, req: dict, now: float) -> dict:
+        """Open the round of a request: a channel round goes to ``training`` (KD, or full DASEIN
+        when the CR policy changes the CR), a domain round restarts the collection."""
+        trig = Trigger(req["trigger"])
+        if trig is Trigger.CHANNEL:
+            est = self.target_snr_estimate()
+            snr = [e if e is not None and math.isfinite(e) else est[k] for k, e in enumerate(req.get("snr_db") or est)]
+            cr = self.cr_policy.choose(snr, self.live_cr(), self.cfg.cr)
+            step = "kd" if cr == self.live_cr() else "dasein"
+            r = self.sched.open(trig, now, req["reason"], self._round_inputs(snr, "drift detector", self.store.num_complete,
+                                                                            step, cr))
+            self.set_state("training", error=None)
+        else:
+            self.store.clear()
+            win = self.clock()
+            r = self.sched.open(trig, now, req["reason"], {"n_target": None, "step": "dasein"})
+            self.set_state("collecting", collect_for=Trigger.DOMAIN.value, error=None,
+                           collect_from=win.now_frame(now) if win is not None else 0)
+        log.info("round %d (%s) opened: %s", r["number"], r["trigger"], r["reason"])
+        return r
+
+    def start_training(self, now: float | None = None) -> dict:
+        """The collection is complete: open the initial round (or go on with the open domain round) and train."""
+        now = time.time() if now is None else now
+        r = self.sched.open_round
+        if r is None:
+            r = self.sched.open(Trigger.INITIAL if self.st["version"] == 0 else Trigger.DOMAIN, now,
+                                "first samples in" if self.st["version"] == 0 else "samples in", {"step": "dasein"})
+        snr, where = self.target_snr() if r["trigger"] == Trigger.INITIAL.value else (self.target_snr_estimate(),
+                                                                                        "server estimate")
+        cr = self.cr_policy.choose(snr, self.live_cr(), self.cfg.cr)
+        r["inputs"] = {**r.get("inputs", {}), **self._round_inputs(snr, where, self.store.num_complete, "dasein", cr)}
+        r["training_at"] = now
+        self.set_state("training")  # (collect_for stays until the round closes: a restart collects for it again)
+        return r
+
+    def target_snr_estimate(self) -> list[float]:
+        with self._lock:
+            est = self.snr_est
+        if est is not None and all(math.isfinite(e) for e in est):
+            return [round(e, 2) for e in est]
+        return list(self.cfg.snr_db)
+
+    def close_round(self, outcome: str, now: float | None = None, **fields) -> None:
+        """Close the open round; the detectors start again against the live version."""
+        now = time.time() if now is None else now
+        r = self.sched.close(outcome, now, **fields)
+        self.st["collect_for"] = None
+        with self._lock:
+            self.channel.reset()
+            self.domain.reset()
+        if r is not None:
+            if self.sched.drop_superseded((r.get("inputs") or {}).get("snr_db"), self.drift.snr_threshold_db):
+                log.info("pending channel round dropped: round %d trained at those SNRs", r["number"])
+            log.info("round %d (%s) %s, version %s", r["number"], r["trigger"], outcome, r.get("version"))
+        self.save()
+
+    def fail_training(self, error: str) -> None:
+        self.set_state("failed", error=error)
+        self.close_round("failed", error=error)
+
+    def _teacher_path(self, v: int) -> Path:
+        return self.state_dir / "models" / f"teacher-v{v}.pt"
+
+    def _load_teacher(self, v: int) -> EdgeInferenceSystem:
+        """The live version's teacher (its step-1 model at the source SNR; the checkpoint's
+        system for version 0, or when its file is lost)."""
+        from ..config import SystemConfig
+
+        p = self._teacher_path(v)
+        if v and p.exists():
+            try:
+                d = torch.load(p, map_location="cpu", weights_only=True)
+                t = EdgeInferenceSystem(SystemConfig.from_dict(json.loads(d["cfg"])))
+                t.load_state_dict(d["state"], strict=False)
+                return t.eval()
+            except Exception as exc:  # noqa: BLE001 - the checkpoint's system is the fallback
+                log.warning("teacher of version %d unreadable (%s): the checkpoint's system teaches", v, exc)
+        return self.system
+
+    def _save_teacher(self, v: int, teacher: EdgeInferenceSystem) -> None:
+        p = self._teacher_path(v)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_name(p.name + ".tmp")
+        state = {n: t for n, t in teacher.state_dict().items() if not n.startswith("extractor.")}
+        torch.save({"cfg": json.dumps(teacher.cfg.to_dict()), "state": state}, tmp)
+        os.replace(tmp, p)
 
     def target_snr(self) -> tuple[list[float], str]:
         if self.snr_target_cfg is not None:
@@ -375,19 +557,36 @@ class AdapterCore:
 
     # -- adaptation --------------------------------------------------------------------------
     def train(self) -> tuple[EdgeInferenceSystem, dict]:
-        from .dasein import adapt_system
+        """The open round's training: KD only (a channel round at the live CR), else full DASEIN
+        (at the round's CR). The initial round without a recorded round (an older state) is DASEIN."""
+        from .dasein import adapt_system, kd_system
 
-        x, frames = self.store.samples(self.adapt_after)
-        snr, where = self.target_snr()
-        log.info("DASEIN on %d target samples (frames %d..%d), target SNR %s (%s)", len(frames), frames[0],
-                 frames[-1], snr, where)
+        r = self.sched.open_round or {}
+        inputs = r.get("inputs") or {}
+        kd = inputs.get("step") == "kd"
+        x, frames = self.store.samples(None if r.get("trigger") == Trigger.CHANNEL.value else self.adapt_after)
+        if not frames:
+            raise RuntimeError("no complete target sample in the store")
+        if inputs.get("snr_db") is not None:
+            snr, where = list(inputs["snr_db"]), inputs.get("snr_from", "round")
+        else:
+            snr, where = self.target_snr()
+        cr = float(inputs.get("cr", self.live_cr()))
+        log.info("%s on %d target samples (frames %d..%d), target SNR %s (%s), CR %g",
+                 "KD (step 2)" if kd else "DASEIN", len(frames), frames[0], frames[-1], snr, where, cr)
 
         def prog(stage, e, total):
             self.progress = e / max(total, 1)
 
-        new, hist = adapt_system(self.system, self.source, torch.from_numpy(x), snr_target=snr, on_epoch=prog,
-                                 **self.adapt_kw)
-        hist.update(snr_target=snr, snr_target_source=where, n_target=len(frames))
+        xt = torch.from_numpy(x)
+        if kd:
+            new, hist = kd_system(self.teacher, self.source, xt, snr_target=snr, on_epoch=prog,
+                                  **{k: v for k, v in self.adapt_kw.items() if k != "epochs"})
+            hist["teacher"] = self.teacher
+        else:
+            new, hist = adapt_system(self.system, self.source, xt, snr_target=snr, on_epoch=prog, keep_teacher=True,
+                                     cr=None if cr == self.cfg.cr else cr, **self.adapt_kw)
+        hist.update(snr_target=snr, snr_target_source=where, n_target=len(frames), cr=cr, a_out=new.cfg.a_out)
         return new, hist
 
     def make_rollout(self, new: EdgeInferenceSystem, hist: dict) -> int:
@@ -395,7 +594,9 @@ class AdapterCore:
         the next one is above the last published and above every version in ``rollout/`` (whose
         bundles parties may hold though ``state.json`` was lost)."""
         v = max([self.st["published"], *self.versions_on_disk()]) + 1
-        meta = {"snr_target": hist.get("snr_target"), "n_target": hist.get("n_target")}
+        teacher = hist.pop("teacher", None)
+        # the signed meta names the version's compressed size: parties take a new CR's shapes from it
+        meta = {"snr_target": hist.get("snr_target"), "n_target": hist.get("n_target"), "a_out": int(new.cfg.a_out)}
         rollout_id = secrets.token_hex(8)
         bind = {"system": self.system_id, "base": self.base, "rollout": rollout_id}
         parties: dict[str, bytes] = {}
@@ -411,10 +612,18 @@ class AdapterCore:
         for party, blob in parties.items():
             _write_bytes_atomic(self.state_dir / "rollout" / f"v{v}" / _party_file(party), blob)
             sha[party] = json.loads(decode(blob, "weights")["header"])["sha256"]
+        if teacher is not None:
+            self._save_teacher(v, teacher)
+            self._next_teacher = teacher
         self.st["published"] = v
+        r = self.sched.open_round
         self.st["rollouts"][v] = {"sha256": sha, "rollout_id": rollout_id, "trained_at": time.time(), "switch_frame": None,
+                                  "cr": float(new.cfg.cr), "a_out": int(new.cfg.a_out),
+                                  "round": r["number"] if r else None,
                                   "history": {k: hist[k] for k in ("seconds", "implementation", "snr_target",
                                                                    "snr_target_source", "n_target") if k in hist}}
+        self.sched.update(version=v, trained_at=time.time(),
+                          train_seconds=hist.get("seconds"))
         self.set_state("rolling_out")
         return v
 
@@ -452,6 +661,11 @@ class AdapterCore:
             r["unconfirmed"] = list(unconfirmed)
         self.st["version"] = v
         self.set_state("committed")
+        teacher = getattr(self, "_next_teacher", None)
+        self.teacher = teacher if teacher is not None else self._load_teacher(v)
+        self._next_teacher = None
+        self.close_round("committed", switch_frame=r.get("switch_frame"), switched_at=switched_at,
+                         redeploy_seconds=r["redeploy_seconds"], unconfirmed=list(unconfirmed or []))
 
     def unacknowledged(self, v: int, parties: list[tuple[str, str]], need_active: bool) -> list[str]:
         """The parties (``server``, ``device/<k>``) of ``parties`` that have not acknowledged
@@ -479,6 +693,8 @@ class AdapterCore:
         r["failed"] = {"at": time.time() if now is None else now, "reason": reason, "unacknowledged": list(missing)}
         log.error("rollout of version %d failed: %s (unacknowledged: %s)", v, reason, ", ".join(missing) or "-")
         self.set_state("failed", error=f"rollout v{v}: {reason}; unacknowledged: {', '.join(missing) or '-'}")
+        self._next_teacher = None
+        self.close_round("failed", error=f"rollout: {reason}")
 
     def rollout_step(self, parties: list[tuple[str, str]], *, margin_s: float, ack_timeout_s: float,
                      phase_since: float, now: float | None = None) -> str | None:

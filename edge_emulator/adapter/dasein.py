@@ -10,6 +10,11 @@ It runs the one adaptation job (``edge_emulator.adapt.run_job``) with method ``d
 (UDA at the source SNR from a seeded fresh initialisation; by default the label-free selection
 ``--select auto`` over the dsan preset, see ``adapt/config.py`` ``DEFAULT_SELECT``), then step 2,
 KD into a student at ``snr_target``.
+
+``kd_system(teacher, source, target_x, snr_target=...)`` is step 2 alone (Algorithm 2 of the
+paper, :func:`edge_emulator.adapt.methods.step2`): the student starts from ``teacher`` (the live
+version's step-1 model, its links at the source SNR) and learns at ``snr_target``; what a
+channel-drift round runs (seconds of work, no step 1).
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ def _target_set(target_x: torch.Tensor, classes: list[str]) -> Any:
 def adapt_system(system: EdgeInferenceSystem, source: FeatureSet, target_x: torch.Tensor, *,
                  snr_target: Sequence[float], preset: str | None = None, select: str | None = "default",
                  grid: str | None = None, on_epoch: Callable[[str, int, int], None] | None = None,
+                 cr: float | None = None, keep_teacher: bool = False,
                  **overrides) -> tuple[EdgeInferenceSystem, dict]:
     """DASEIN (step 1, selected without labels, + step 2); returns (adapted system at ``snr_target``, history).
 
@@ -41,7 +47,9 @@ def adapt_system(system: EdgeInferenceSystem, source: FeatureSet, target_x: torc
     ``cfg.snr_db``) defines the adapted one. ``preset`` (default ``DEFAULT_PRESET``) and
     ``overrides`` (AdaptConfig fields such as ``epochs``, ``finetune_epochs``, ``batch_size``,
     ``seed``; None values ignored) set the training; ``select`` a validator, ``"auto"``, ``None``
-    (no selection) or ``"default"`` (``DEFAULT_SELECT``).
+    (no selection) or ``"default"`` (``DEFAULT_SELECT``). ``cr``: another compression rate
+    than the system's (a new compressor and decoder shape, trained from a fresh initialisation);
+    ``keep_teacher``: the history's ``teacher`` is the step-1 model (the next KD round's teacher).
     """
     import copy
 
@@ -55,7 +63,11 @@ def adapt_system(system: EdgeInferenceSystem, source: FeatureSet, target_x: torc
     cfg.val_fraction = 0.0  # the service's source set is the checkpoint's training domain: all of it trains
     sel = DEFAULT_SELECT if select == "default" else select
     validator = DEFAULT_VALIDATOR if sel == "auto" else sel
-    job = AdaptJob("dasein", copy.deepcopy(system.cfg), cfg, snr_target=snr_target, select=validator,
+    sys_cfg = copy.deepcopy(system.cfg)
+    if cr is not None:
+        sys_cfg.cr = float(cr)
+        sys_cfg.validate()
+    job = AdaptJob("dasein", sys_cfg, cfg, snr_target=snr_target, select=validator,
                    grid=parse_grid(grid if grid is not None else (DEFAULT_GRID if validator else None)))
     target = _target_set(target_x, list(system.cfg.classes))
     n_grid = max(1, len(job.grid.get("lambda_uda", [0])))
@@ -73,4 +85,36 @@ def adapt_system(system: EdgeInferenceSystem, source: FeatureSet, target_x: torc
     history = {"epochs": best.history.get("epochs", []), "implementation": "edge_emulator.adapt.run_job(method='dasein')",
                "selected": best.params, "scores": best.scores, "candidates": n_grid,
                "seconds": time.perf_counter() - t0}
+    if keep_teacher and best.teacher is not None:
+        history["teacher"] = best.teacher.eval()
     return best.system.eval(), history
+
+
+def kd_system(teacher: EdgeInferenceSystem, source: FeatureSet, target_x: torch.Tensor, *,
+              snr_target: Sequence[float], preset: str | None = None,
+              on_epoch: Callable[[str, int, int], None] | None = None,
+              **overrides) -> tuple[EdgeInferenceSystem, dict]:
+    """DASEIN step 2 only (module docstring): (student at ``snr_target``, history)."""
+    from ..adapt.config import DEFAULT_PRESET, AdaptConfig
+    from ..adapt.methods import Member, step2
+
+    snr_target = [float(s) for s in snr_target]
+    cfg = AdaptConfig.from_preset(preset or DEFAULT_PRESET, **overrides)
+    cfg.val_fraction = 0.0
+    cfg.snr_target = snr_target
+    cfg.validate()
+    total = cfg.e_f(teacher.cfg.channel)
+    done = [0]
+
+    def progress(e, rows):
+        done[0] += 1
+        if on_epoch:
+            on_epoch("s2", min(done[0], total), total)
+
+    t0 = time.perf_counter()
+    target = _target_set(target_x, list(teacher.cfg.classes))
+    students, hists = step2([teacher.eval()], source, target, [Member(cfg, torch.arange(len(source)))], snr_target,
+                            context={"on_epoch": progress})
+    history = {"epochs": hists[0], "implementation": "edge_emulator.adapt.methods.step2 (KD only)",
+               "seconds": time.perf_counter() - t0}
+    return students[0].eval(), history

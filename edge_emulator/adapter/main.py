@@ -14,7 +14,13 @@ the adapter's frame clock (``--fps`` / ``--t0``, else the clock a strict majorit
 announce), re-publish the commit until every party reports the switch (again with its bundle's
 SHA-256). A party that does not acknowledge within ``ack_timeout_s`` (``--ack-timeout``) fails
 the rollout cleanly (nothing committed; state ``failed``, the missing parties in the rollout's
-record); one that never confirms the switch is recorded as ``unconfirmed``. Who a status
+record); one that never confirms the switch is recorded as ``unconfirmed``.
+
+Rounds (:mod:`.rounds`, :mod:`.drift`): with ``drift`` enabled (the default of ``edge-emu adapter``),
+once a version is live the adapter watches the server's SNR estimates and health and starts a
+new round by itself on a drift: a channel round trains at once (KD, seconds), a domain round
+collects afresh first. Its status (``info.rounds``, ``info.drift``, ``info.pending_round``) and
+stats (``rounds``) list every round. Who a status
 message is from is read from its key, never from its payload (:meth:`.core.AdapterCore.on_status`).
 """
 
@@ -33,6 +39,8 @@ from ..config import DEFAULT_ADAPT_AFTER, SERVICE_BATCH_SIZE
 from ..transport import KeySpace, ZenohConfig, device_index, encode, load_key, publish_bundle, safe_callback
 from ..emulator.common import FrameClock, ProcessRuntime, limit_threads
 from ..emulator.net import AliveTracker, block_publisher
+from .drift import DriftConfig
+from .rounds import CrPolicy
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +72,8 @@ class AdapterOptions:
     fsync: bool = True
     threads: int = 1
     extra: dict = field(default_factory=dict)
+    drift: DriftConfig = field(default_factory=DriftConfig)  # enabled: adapt again on drift
+    cr_policy: CrPolicy = field(default_factory=CrPolicy)
 
 
 def _source_features(system, meta, data: str | None):
@@ -119,7 +129,8 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
                        snr_target=o.snr_target, fsync=o.fsync,
                        clock=FrameClock(o.fps, o.t0) if o.fps is not None else None, frame_window_s=o.frame_window_s,
                        adapt_kw={"epochs": o.epochs, "finetune_epochs": o.finetune_epochs,
-                                 "batch_size": o.batch_size, "seed": o.seed})
+                                 "batch_size": o.batch_size, "seed": o.seed},
+                       drift=o.drift, cr_policy=o.cr_policy)
     K = core.K
     train_box: dict[str, Any] = {}
 
@@ -131,12 +142,16 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
                 "info": {"progress": core.progress, "snr_estimate": core.snr_est, "published": v,
                          "switch_frame": r.get("switch_frame"), "trained_at": r.get("trained_at"),
                          "switched_at": r.get("switched_at"), "redeploy_seconds": r.get("redeploy_seconds"),
-                         "history": r.get("history"), "error": core.st.get("error")}}
+                         "history": r.get("history"), "error": core.st.get("error"),
+                         "a_out": r.get("a_out", core.cfg.a_out), "rounds": core.st["rounds"][-20:],
+                         "pending_round": core.sched.pending,
+                         "drift": {"enabled": core.drift.enabled, "channel": core.channel.to_json(),
+                                   "domain": core.domain.to_json()}}}
 
     def stats() -> dict[str, Any]:
         s = status()
         return {"state": s["state"], "version": s["version"], **s["counters"], "rollouts": core.st["rollouts"],
-                "offer_keys": len(core.store.keys())}
+                "rounds": core.st["rounds"], "offer_keys": len(core.store.keys())}
 
     rt.status_fn, rt.stats_fn = status, stats
     session = rt.open(ZenohConfig(connect=o.connect))
@@ -166,9 +181,11 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
         phase, phase_since = None, time.time()  # the rollout phase and since when (the ack timeout)
 
         def adapter_status() -> None:
+            r = core.sched.open_round
+            what = f"round {r['number']} ({r['trigger']}): " if r else ""
             pub_status.put(encode("adapter_status", state=core.state, version=core.st["version"], t=time.time(),
                                   progress=float(core.progress),
-                                  detail=f"{core.store.num_complete}/{core.adapt_after} samples"))
+                                  detail=f"{what}{core.store.num_complete}/{core.adapt_after} samples"))
 
         def publish_bundles(v: int) -> None:
             for party, blob in core.bundles(v).items():
@@ -182,8 +199,12 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
         while not rt.stop.is_set():
             now = time.time()
             state = core.state
-            if state == "collecting" and core.ready() and "thread" not in train_box:
-                core.set_state("training")
+            if "thread" not in train_box and core.poll_rounds(now) is not None:
+                state = core.state  # a channel round trains at once; a domain round collects first
+            if state in ("collecting", "training") and "thread" not in train_box and (
+                    core.ready() if state == "collecting" else core.sched.open_round is not None):
+                if state == "collecting":
+                    core.start_training(now)
 
                 def work() -> None:
                     try:
@@ -198,7 +219,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
                 th = train_box.pop("thread")
                 th.join()
                 if "error" in train_box:
-                    core.set_state("failed", error=str(train_box.pop("error")).splitlines()[0][:200])
+                    core.fail_training(str(train_box.pop("error")).splitlines()[0][:200])
                 else:
                     new, hist = train_box.pop("result")
                     v = core.make_rollout(new, hist)

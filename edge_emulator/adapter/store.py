@@ -28,7 +28,8 @@ One SQLite database (``sqlite3``, standard library) with a rollback journal, one
   database (the damaged file is kept beside it as ``*.damaged-<time>``) and the unreadable rows
   are counted as corrupt.
 
-Samples are deduplicated by ``(frame, device)``. A target *sample* is a frame for which all K
+:meth:`OfferStore.clear` forgets every offer (the adaptation service restarts its collection
+when the target domain drifted). Samples are deduplicated by ``(frame, device)``. A target *sample* is a frame for which all K
 devices' features are in: ``[K, a_in]``, in the order the samples completed.
 
 * **Bounds.** At most ``max_incomplete`` frames wait for their missing devices: beyond that the
@@ -332,6 +333,24 @@ class OfferStore:
             if len(self._incomplete) > self.max_incomplete:  # the lowest incomplete frames go
                 self._drop(sorted(self._incomplete)[:len(self._incomplete) - self.max_incomplete])
             return new
+
+    def clear(self) -> int:
+        """Forget every offer (rows and indices; the collection restarts: a domain drift); how many
+        rows went. A failed delete raises :class:`StoreWriteError` and forgets nothing."""
+        with self._lock:
+            if self.readonly or self._conn is None:
+                raise RuntimeError("the offer store was opened read-only")
+            try:
+                self._conn.execute("DELETE FROM offers")
+            except sqlite3.Error as exc:
+                self.write_errors += 1
+                raise StoreWriteError(f"offer store not cleared: {exc}") from None
+            n = self.records
+            self._have.clear()
+            self._complete.clear()
+            self._incomplete.clear()
+            self.records = 0
+            return n
 
     def _checkpoint(self) -> None:
         try:

@@ -174,19 +174,24 @@ def server(
     t0: Optional[float] = typer.Option(None, "--t0", help=CLOCK_T0_HELP),
     frame_window: float = typer.Option(30.0, "--frame-window", help=FRAME_WINDOW_HELP),
     state_file: StateFileOpt = None,
+    snr_window: int = typer.Option(32, "--snr-window", help="Views per link in the SNR estimate's sliding window"),
+    health_window: int = typer.Option(64, "--health-window", help="Complete frames in the health window and in each version's reference (label-free drift signals)"),
 ) -> None:
-    """Run the edge server: align the K views of each frame, decode, publish predictions and SNR estimates."""
+    """Run the edge server: align the K views of each frame, decode, publish predictions, SNR estimates and health."""
     from ..config import ConfigError
     from ..server.main import ServerOptions, run_server
 
     _clock(fps, t0)
     if deadline_ms <= 0:
         raise ConfigError(f"--deadline-ms must be > 0, got {deadline_ms}")
+    if snr_window < 4 or health_window < 8:
+        raise ConfigError(f"--snr-window must be >= 4 and --health-window >= 8, got {snr_window}, {health_window}")
     _setup("server", "0", proc, peer)
     run_server(ServerOptions(checkpoint=checkpoint, connect=list(peer.connect or []), system=proc.system,
                              key=peer.key, key_file=peer.key_file, deadline_ms=deadline_ms,
                              parent_pid=proc.parent_pid, stats=peer.stats, insecure_dev_key=peer.insecure_dev_key,
-                             fps=fps, t0=t0, frame_window_s=frame_window, state_file=state_file))
+                             fps=fps, t0=t0, frame_window_s=frame_window, state_file=state_file,
+                             snr_window=snr_window, health_window=health_window))
 
 
 @app.command()
@@ -210,9 +215,18 @@ def adapter(
     t0: Optional[float] = typer.Option(None, "--t0", help=CLOCK_T0_HELP),
     frame_window: float = typer.Option(30.0, "--frame-window", help=FRAME_WINDOW_HELP),
     no_fsync: bool = typer.Option(False, "--no-fsync", hidden=True),
+    drift: bool = typer.Option(True, "--drift/--no-drift", help="Adapt again by itself on a channel or domain drift (docs/adapter.md)"),
+    drift_snr_db: float = typer.Option(3.0, "--drift-snr-db", help="A link drifts when its SNR estimate moves more than this (dB; or z x its spread in the reference)"),
+    drift_hold: float = typer.Option(8.0, "--drift-hold", help="... for longer than this many seconds (and has settled)"),
+    drift_domain_hold: float = typer.Option(10.0, "--drift-domain-hold", help="Seconds the health signals must stay beyond their thresholds"),
+    drift_z: float = typer.Option(4.0, "--drift-z", help="Thresholds at z standard errors of the reference's signals"),
+    cr_policy: bool = typer.Option(True, "--cr-policy/--no-cr-policy", help="A round at a very low SNR rolls out a larger CR (the paper, Sec. IV-C)"),
+    cr_boost: float = typer.Option(0.25, "--cr-boost", help="The larger CR"),
+    cr_boost_below: float = typer.Option(-16.0, "--cr-boost-below", help="... when a target SNR is below this (dB)"),
+    cr_restore_above: float = typer.Option(-10.0, "--cr-restore-above", help="Back to the checkpoint's CR when every target SNR is above this (dB)"),
 ) -> None:
     """Run the adaptation service: collect unlabeled target features, run DASEIN (the dsan preset; default
-    --snr-target: the server's estimate), roll the new weights out."""
+    --snr-target: the server's estimate), roll the new weights out; then adapt again on drift."""
     from ..adapt.config import DEFAULT_PRESET, AdaptConfig
     from ..adapter.main import AdapterOptions, run_adapter
     from ..checkpoint import read_config
@@ -227,6 +241,15 @@ def adapter(
                             batch_size=batch_size).validate()
     if margin is not None and not 0 < margin <= 10:
         raise ConfigError(f"--margin must be within (0, 10] s, got {margin}")
+    from ..adapter.drift import DriftConfig
+    from ..adapter.rounds import CrPolicy
+
+    drift_cfg = DriftConfig(enabled=drift, snr_threshold_db=drift_snr_db, snr_hold_s=drift_hold,
+                            domain_hold_s=drift_domain_hold, z=drift_z)
+    policy = CrPolicy(enabled=cr_policy, boost_cr=cr_boost, boost_below_db=cr_boost_below,
+                      restore_above_db=cr_restore_above)
+    drift_cfg.validate()
+    policy.validate()
     _setup("adapter", "0", proc, peer)  # the network exposure is refused before the checkpoint is read
     k = int(read_config(checkpoint)["system"]["num_devices"])
     snr_t = parse_snr(snr_target, k) if snr_target else None
@@ -236,7 +259,7 @@ def adapter(
                                batch_size=batch_size, seed=seed, margin_s=margin, parent_pid=proc.parent_pid,
                                stats=peer.stats, insecure_dev_key=peer.insecure_dev_key, data=data,
                                fsync=not no_fsync, fps=fps, t0=t0, frame_window_s=frame_window,
-                               ack_timeout_s=ack_timeout))
+                               ack_timeout_s=ack_timeout, drift=drift_cfg, cr_policy=policy))
 
 
 REPORT_ROWS = ("devices", "frames_decoded", "frames_incomplete", "frames_lost", "mismatched_version_frames",

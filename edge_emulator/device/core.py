@@ -28,6 +28,7 @@ import torch
 from ..models import EdgeInferenceSystem
 from ..models.extractor import preprocess
 from ..transport import device_party, encode
+from ..transport.weights import meta_a_out
 from ..emulator.stages import DEVICE_STAGES, StageTimes
 from ..emulator.versioning import VersionManager, base_digest
 
@@ -44,6 +45,14 @@ def device_state(system: EdgeInferenceSystem, k: int) -> dict[str, torch.Tensor]
     if system.normalizer.enabled:
         out["normalizer.mean"] = system.normalizer.mean[k].detach().cpu().clone().contiguous()
         out["normalizer.std"] = system.normalizer.std[k].detach().cpu().clone().contiguous()
+    return out
+
+
+def compressor_shapes(base: dict, a_out: int) -> dict:
+    """Device k's bundle shapes with a compressor of ``a_out`` outputs (the normalizer's stay)."""
+    out = dict(base)
+    a_in = base["compressor.linear.weight"][1]
+    out["compressor.linear.weight"], out["compressor.linear.bias"] = (a_out, a_in), (a_out,)
     return out
 
 
@@ -71,15 +80,25 @@ class DeviceCore:
         if system_id is not None and base is None:
             base = base_digest(system)
         # bound to its deployment (system id, base checkpoint) when given one; persists what it accepted
-        self.vm = VersionManager(device_party(k), key, {n: tuple(t.shape) for n, t in state.items()}, rejects,
+        shapes = {n: tuple(t.shape) for n, t in state.items()}
+        a_in, a0 = self.cfg.feature_dim, self.cfg.a_out
+        # a version's compressor may have another a_out (a round's larger CR: its bundle's signed meta names it)
+        self.vm = VersionManager(device_party(k), key, shapes, rejects,
                                  initial_state=state, on_activate=self._load, system=system_id,
-                                 base=base if system_id is not None else None, state_path=state_path)
+                                 base=base if system_id is not None else None, state_path=state_path,
+                                 shapes_for=lambda meta: compressor_shapes(shapes, meta_a_out(meta, a0, max(a0, a_in))),
+                                 max_shapes=compressor_shapes(shapes, max(a0, a_in)))
         self.frames = 0
         self.offers = 0
         self.last_frame: int | None = None
         self.stages = StageTimes(DEVICE_STAGES)  # where a frame's time goes on this device
 
     def _load(self, version: int, state: dict) -> None:
+        w = state["compressor.linear.weight"]
+        if tuple(w.shape) != tuple(self.compressor.linear.weight.shape):  # another CR: a new compressor's shape
+            from ..models.compressor import Compressor
+
+            self.compressor = Compressor(w.shape[1], w.shape[0], self.compressor.bounded).eval()
         self.compressor.load_state_dict({n[len("compressor."):]: t for n, t in state.items()
                                          if n.startswith("compressor.")})
         if self.norm:

@@ -55,7 +55,9 @@ class VersionManager:
 
     def __init__(self, party: str, key: bytes, expected_shapes: Mapping[str, tuple], rejects,
                  initial_state: dict | None = None, on_activate: Callable[[int, dict], None] | None = None, *,
-                 system: str | None = None, base: str | None = None, state_path: Path | None = None) -> None:
+                 system: str | None = None, base: str | None = None, state_path: Path | None = None,
+                 shapes_for: Callable[[dict], Mapping[str, tuple]] | None = None,
+                 max_shapes: Mapping[str, tuple] | None = None) -> None:
         self.party = party
         self.system, self.base = system, base
         self.state_path = Path(state_path) if state_path is not None else None
@@ -75,7 +77,10 @@ class VersionManager:
         self.rollout_ids: dict[int, str | None] = {}
         # a bundle's expected size (its tensors as float32, twice over for slack, + header and
         # envelope): the cap checked before a payload is copied
-        n = sum(math.prod(s) for s in self.expected_shapes.values())
+        # ``shapes_for``: the shapes a bundle must have as a function of its signed meta (a version
+        # with another CR carries its ``a_out`` there); ``max_shapes``: the largest it may name
+        self.shapes_for = shapes_for
+        n = sum(math.prod(s) for s in (max_shapes or self.expected_shapes).values())
         self.max_bundle_bytes = 8 * n + (64 << 10)
         # the highest version this party accepted (persisted): nothing older is taken again
         self.floor, self.floor_sha, self.floor_rollout = 0, None, None
@@ -121,7 +126,8 @@ class VersionManager:
         with self._lock:
             if isinstance(hint, int) and hint in self.sha and self.sha[hint] == hint_sha:
                 return None  # a re-send of what we hold already
-        version, state, meta = unpack_bundle(payload, key=self.key, expected_shapes=self.expected_shapes,
+        version, state, meta = unpack_bundle(payload, key=self.key,
+                                             expected_shapes=self.shapes_for or self.expected_shapes,
                                              party=self.party, system=self.system, base=self.base,
                                              max_bytes=self.max_bundle_bytes)
         h = json.loads(msg["header"])

@@ -27,8 +27,16 @@
   10^2)) is left out of the estimate and counted (``snr_outliers``). The digital link's
   output is demodulated and de-quantised, so its power says nothing about the noise: no
   estimate (None) there.
+* **Health.** Label-free signals of the predictions of the current version over a sliding
+  window (:mod:`.health`): mean confidence, entropy, the share above the KD mask threshold and a
+  feature MMD against the version's reference (captured from its first window), in ``status()``
+  (``info.health``) and on ``server/snr``.
+* **CR per version.** A version may carry another compressed size ``a_out`` (a round with a
+  larger CR: its decoder bundle's signed meta names it, ``transport.weights.meta_a_out``); a
+  view must have its own version's ``a_out`` floats (``wrong_shape`` otherwise).
 * **Refusals** (counted by reason in ``rejects``): undecodable envelopes, ``too_large`` (a
-  ``features`` payload beyond ``a_out`` float32 and its fields, refused before it is copied), ``unknown_device``,
+  ``features`` payload beyond ``a_in`` float32, the largest ``a_out`` of any version, and its
+  fields, refused before it is copied), ``unknown_device``,
   ``device_mismatch`` (key and envelope disagree), ``wrong_shape``, ``non_finite``,
   ``unknown_version``, ``duplicate_view``, ``implausible_frame``, ``no_clock``; for device
   status messages ``status_mismatch`` (payload and key disagree) and ``implausible_clock``.
@@ -57,6 +65,8 @@ from ..emulator.common import FrameClock
 from ..emulator.versioning import VersionManager
 from ..transport import WireError, decode
 from ..transport.fastwire import FeaturesDecoder
+from ..transport.weights import meta_a_out
+from .health import KD_EPSILON, HealthMonitor
 
 log = logging.getLogger(__name__)
 
@@ -133,16 +143,23 @@ class SnrEstimator:
     def all(self) -> list[float | None]:
         return [self.estimate(k) for k in range(self.num_devices)]
 
+    def counts(self) -> list[int]:
+        """How many views each link's estimate is over now (at most ``window``)."""
+        return [len(w) for w in self._p]
+
 
 class ServerCore:
     def __init__(self, cfg: SystemConfig, decoder_state: dict, *, key: bytes, rejects, deadline_s: float = 0.5,
                  snr_window: int = 128, max_open: int = 4096, clock: FrameClock | None = None,
                  frame_window_s: float = 30.0, require_clock: bool = False, system_id: str | None = None,
-                 base: str | None = None, state_path=None) -> None:
+                 base: str | None = None, state_path=None, health_window: int = 64,
+                 epsilon: float = KD_EPSILON) -> None:
         self.cfg = cfg
         self.K, self.a_out, self.C = cfg.num_devices, cfg.a_out, cfg.num_classes
+        self.a_in = cfg.feature_dim
         self.deadline_s = float(deadline_s)
-        self.max_features_bytes = 4 * self.a_out + 2048  # z (a_out float32) + the other fields, checked before copying
+        # z (at most a_in float32: CR <= 1, whatever a version's a_out) + the other fields, checked before copying
+        self.max_features_bytes = 4 * max(self.a_out, self.a_in) + 2048
         self.rejects = rejects
         self.max_open = int(max_open)
         self.frame_window_s = float(frame_window_s)
@@ -152,9 +169,13 @@ class ServerCore:
         self.clock_vote = ClockVote(self.K)
         state = {n: t.detach().clone() for n, t in decoder_state.items()}
         # bound to its deployment (system id, base checkpoint digest) when given one
-        self.vm = VersionManager("server", key, {n: tuple(t.shape) for n, t in state.items()}, rejects,
+        shapes = {n: tuple(t.shape) for n, t in state.items()}
+        self.vm = VersionManager("server", key, shapes, rejects,
                                  initial_state=state, system=system_id, base=base if system_id is not None else None,
-                                 state_path=state_path)
+                                 state_path=state_path, shapes_for=lambda meta: self._decoder_shapes(shapes, meta),
+                                 max_shapes=self._decoder_shapes(shapes, {"a_out": max(self.a_out, self.a_in)}))
+        self._a_out: dict[int, int] = {0: self.a_out}  # version -> its a_out (from its decoder)
+        self.health = HealthMonitor(health_window, epsilon)
         self._np: dict[int, tuple] = {}
         self.snr = SnrEstimator(self.K, snr_window) if cfg.channel == "analog" else None
         self._cond = threading.Condition()
@@ -165,7 +186,7 @@ class ServerCore:
         self.alive: set[int] = set()
         self._all = (1 << self.K) - 1
         self._expect = self._all  # bit mask of the devices a frame waits for
-        self._wire = FeaturesDecoder(self.a_out, max_bytes=self.max_features_bytes)
+        self._wire = FeaturesDecoder(None, max_bytes=self.max_features_bytes)  # the length: per version (_check)
         self._done: OrderedDict[int, None] = OrderedDict()  # recently decoded frames (bounded)
         self._done_cap = 65536
         self._done_heap: list[int] = []  # min-heap over _done (lazy deletion): the smallest done frame
@@ -263,7 +284,28 @@ class ServerCore:
             raise WireError("implausible_frame", f"negative frame id {m.frame}")
         if not self.vm.known(m.version):
             raise WireError("unknown_version", f"model version {m.version} is unknown here")
+        a = self.a_out_of(m.version)
+        if len(z) != a:
+            raise WireError("wrong_shape", f"z has shape [{len(z)}], expected [{a}] (version {m.version})")
         return m, power
+
+    def _decoder_shapes(self, base: dict, meta: dict) -> dict:
+        """The decoder's tensor shapes for the ``a_out`` a bundle's signed meta names (ValueError
+        for a size no version may have)."""
+        a = meta_a_out(meta, self.a_out, max(self.a_out, self.a_in))
+        out = dict(base)
+        out["net.0.weight"] = (base["net.0.weight"][0], self.K * a)
+        return out
+
+    def a_out_of(self, version: int) -> int:
+        """The compressed size of ``version`` (its decoder's input / K); the base's when unknown."""
+        a = self._a_out.get(version)
+        if a is None:
+            st = self.vm.state_of(version)
+            a = self.a_out if st is None else int(st["net.0.weight"].shape[1]) // self.K
+            if st is not None:
+                self._a_out[version] = a
+        return a
 
     def _file_locked(self, m, power: float, t_recv: float) -> bool:
         """File a checked view (the lock held); True when it completed its frame."""
@@ -298,7 +340,7 @@ class ServerCore:
         return lo is None or frame < lo
 
     def _open_slot(self, frame: int, t_recv: float) -> Slot:
-        s = self.open[frame] = Slot(frame, self.K, self.a_out, t_recv)
+        s = self.open[frame] = Slot(frame, self.K, self.a_out_of(self.vm.version_for(frame)), t_recv)
         if len(self.open) > self.max_open:  # bounded: the oldest goes out incomplete
             oldest = next(iter(self.open))
             if oldest not in self.ready:
@@ -306,7 +348,11 @@ class ServerCore:
         return s
 
     def _file(self, s: Slot, k: int, m, t_recv: float) -> None:
-        s.z[k] = m.z
+        n = len(m.z)
+        if n > s.z.shape[1]:  # a view of a version with a larger a_out than the slot was opened for
+            s.z = np.pad(s.z, ((0, 0), (0, n - s.z.shape[1])))
+        s.z[k, :n] = m.z
+        s.z[k, n:] = 0.0
         s.mask |= 1 << k
         s.versions[k] = m.version
         if s.v0 is None:
@@ -420,7 +466,11 @@ class ServerCore:
             log.error("no decoder for version %d (%d frames)", v, len(group))
             return []
         w1, b1, w2, b2 = dec
-        z = group[0].z.reshape(1, -1) if len(group) == 1 else np.stack([s.z for s in group]).reshape(len(group), -1)
+        a = w1.shape[0] // self.K  # this version's a_out
+        if all(s.z.shape[1] == a for s in group):
+            z = group[0].z.reshape(1, -1) if len(group) == 1 else np.stack([s.z for s in group]).reshape(len(group), -1)
+        else:  # slots opened for another version's size (around a switch of CR): cut or pad to this one
+            z = np.stack([np.pad(s.z[:, :a], ((0, 0), (0, max(0, a - s.z.shape[1])))) for s in group]).reshape(len(group), -1)
         mism = [bool((s.mixed or s.v0 != v) and self._zero_other_versions(s, z[i].reshape(self.K, -1), v))
                 for i, s in enumerate(group)]
         h = z @ w1
@@ -432,6 +482,9 @@ class ServerCore:
         p = np.exp(logits, out=logits)
         p /= p.sum(1, keepdims=True)
         t_dec = time.time() if now is None else now
+        whole = [i for i, s in enumerate(group) if s.mask == self._all]  # complete, nothing zeroed
+        if whole:
+            self.health.add(v, p[whole], z[whole])
         out = []
         for s in group:
             self.stages.add("transport", s.transport)
@@ -470,6 +523,12 @@ class ServerCore:
             self.ready.clear()
         return self.decode(slots)
 
+    def snr_views(self) -> list[int]:
+        if self.snr is None:
+            return [0] * self.K
+        with self._cond:
+            return self.snr.counts()
+
     def snr_estimates(self) -> list[float | None]:
         if self.snr is None:
             return [None] * self.K
@@ -478,9 +537,11 @@ class ServerCore:
 
     def status(self) -> dict[str, Any]:
         s = self.vm.status()
+        health = self.health.snapshot()  # (its own lock: the MMD is not computed under the views' lock)
         with self._cond:
             s.update(frame=self.last_decoded, counters=dict(self.counters, open=len(self.open)))
             s["info"] = {"alive": sorted(self.alive), "snr_db": self.snr.all() if self.snr else None,
+                         "a_out": self.a_out_of(self.vm.active), "health": health,
                          "transport_ms": self.stages.summary().get("transport"),
                          "clock": None if self.window is None else
                          {"fps": self.window.clock.fps, "t0": self.window.clock.t0, "window_s": self.window.window_s,

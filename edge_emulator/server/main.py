@@ -1,8 +1,9 @@
 """`edge-emu server`: the edge server as its own process on the Zenoh network.
 
 Subscribes to ``device/*/features``, its bundles ``rollout/*/server`` and ``rollout/commit``;
-publishes ``server/predictions`` (one per frame) and ``server/snr`` (the link SNR estimates,
-once a second); declares ``alive/server/<id>`` and follows the devices' tokens (a device that is
+publishes ``server/predictions`` (one per frame) and ``server/snr`` (the link SNR estimates
+over the last ``snr_window`` views of each link and the label-free health of the current
+version's predictions, :mod:`.health`, once a second); declares ``alive/server/<id>`` and follows the devices' tokens (a device that is
 down is not waited for). It fetches the latest rollout when it starts and then polls for it
 every ``poll_s`` seconds, so a server restarted while the adapter was down catches up. It reads the devices' status messages (``status/device/*``) for the
 frame clock when it is not given ``--fps`` / ``--t0``: views are refused (``no_clock``) until a
@@ -51,6 +52,8 @@ class ServerOptions:
     insecure_dev_key: bool = False
     state_file: Path | None = None  # the highest version accepted, persisted (replays refused after a restart)
     poll_s: float = 2.0  # ask the adapter's queryable for the latest commit this often
+    snr_window: int = 32  # views per link in the SNR estimate (32 at 4 fps: 8 s, so a fade is seen within seconds)
+    health_window: int = 64  # complete frames in the health window and the version's reference
 
 
 FEATURES_QUEUE = 4096  # features received and not yet filed; when full, zenoh holds the rest back (no loss)
@@ -98,7 +101,8 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
     clock = FrameClock(o.fps, o.t0) if o.fps is not None else None
     core = ServerCore(system.cfg, system.decoder.state_dict(), key=key, rejects=rt.rejects,
                       deadline_s=o.deadline_ms / 1000.0, clock=clock, frame_window_s=o.frame_window_s,
-                      require_clock=True, system_id=o.system, base=base_digest(system), state_path=o.state_file)
+                      require_clock=True, system_id=o.system, base=base_digest(system), state_path=o.state_file,
+                      snr_window=o.snr_window, health_window=o.health_window)
     published = {"predictions": 0}
 
     def status() -> dict[str, Any]:
@@ -109,7 +113,8 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
     def stats() -> dict[str, Any]:
         s = status()
         return {"counters": s["counters"], "version": core.vm.active, "versions": core.vm.history,
-                "snr_db": core.snr_estimates(), "stage_ms": core.stages.summary()}
+                "snr_db": core.snr_estimates(), "stage_ms": core.stages.summary(), "health": s["info"]["health"],
+                "a_out": s["info"]["a_out"]}
 
     rt.status_fn, rt.stats_fn = status, stats
     session = rt.open(ZenohConfig(connect=o.connect))
@@ -184,7 +189,8 @@ def run_server(o: ServerOptions) -> dict[str, Any]:
                 est = core.snr_estimates()
                 if any(e is not None for e in est):
                     pub_snr.put(encode("snr", t=now, snr_db=[float("nan") if e is None else e for e in est],
-                                       frame=core.last_decoded))
+                                       frame=core.last_decoded, health=core.health.snapshot(),
+                                       snr_views=core.snr_views()))
             rt.tick()
         # shutdown: the frames still open are decoded (incomplete) rather than lost
         publish(core.drain())

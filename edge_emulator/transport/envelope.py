@@ -315,6 +315,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "t": float,
         "snr_db": ListOf(float),
         "frame": Opt(int),
+        # label-free health of the current version's predictions (server.health.HealthMonitor.snapshot:
+        # version, window, epsilon, n / ref_n, confidence, entropy, kept (+ _sd, ref_), mmd, mmd_null(_sd))
+        "health": Opt(DictOf(Opt(float))),
+        "snr_views": Opt(ListOf(int)),  # views in each link's estimation window
     },
     # adapter -> devices + server: switch to `version` at frame `switch_frame`
     "commit": {

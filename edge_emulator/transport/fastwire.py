@@ -67,8 +67,8 @@ class FeaturesDecoder:
     well-formed ``z`` of another length than ``a_out``.
     """
 
-    def __init__(self, a_out: int, *, max_bytes: int | None = None) -> None:
-        self.a_out = int(a_out)
+    def __init__(self, a_out: int | None, *, max_bytes: int | None = None) -> None:
+        self.a_out = None if a_out is None else int(a_out)  # None: the receiver checks the length (per version)
         self.max_bytes = MAX_PAYLOAD_BYTES["features"] if max_bytes is None else int(max_bytes)
         self._dec = msgspec.msgpack.Decoder(_FeaturesWire)
 
@@ -90,7 +90,7 @@ class FeaturesDecoder:
         if (m.v != ENVELOPE_VERSION or z.dtype != "float32" or len(z.shape) != 1
                 or len(z.data) != 4 * z.shape[0]):
             raise self._slow(raw)
-        if z.shape[0] != self.a_out:
+        if self.a_out is not None and z.shape[0] != self.a_out:
             raise WireError("wrong_shape", f"z has shape {list(z.shape)}, expected [{self.a_out}]")
         return Features(m.frame, m.device, m.version, m.t_capture, m.t_send,
                         np.frombuffer(z.data, dtype=_F32), m.label)

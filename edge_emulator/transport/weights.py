@@ -35,7 +35,7 @@ import os
 import re
 import warnings
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Callable
 
 from .envelope import WireError, decode, encode
 from .keys import SettingError
@@ -138,13 +138,24 @@ def pack_bundle(state: Mapping[str, Any], *, version: int, party: str, key: byte
                   sig=_mac(key, header, blob), tensors=blob)
 
 
-def unpack_bundle(payload: Any, *, key: bytes, expected_shapes: Mapping[str, tuple] | None = None,
+def meta_a_out(meta: Mapping[str, Any], base: int, limit: int) -> int:
+    """The compressed size ``a_out`` a bundle's signed meta names (a round with a larger CR sets
+    ``a_out``; absent: ``base``), within ``1 .. limit`` (CR <= 1); ``ValueError`` otherwise."""
+    a = meta.get("a_out", base)
+    if isinstance(a, bool) or not isinstance(a, int) or not 1 <= a <= limit:
+        raise ValueError(f"a_out {a!r:.20} outside 1..{limit}")
+    return a
+
+
+def unpack_bundle(payload: Any, *, key: bytes, expected_shapes: Mapping[str, tuple] | Callable | None = None,
                   party: str | None = None, min_version: int | None = None, system: str | None = None,
                   base: str | None = None, max_bytes: int | None = None) -> tuple[int, dict[str, Any], dict[str, Any]]:
     """Verify a bundle; return ``(version, state, meta)`` or raise :class:`BundleRejected`.
 
     ``expected_shapes``: exact tensor names and shapes (e.g. ``{k: tuple(v.shape) for k, v in
-    model.state_dict().items()}``).  ``party``: the receiver's own party name.
+    model.state_dict().items()}``), or a callable ``meta -> shapes`` applied to the *signed* meta
+    once the signature checked out (a version whose CR differs names its ``a_out`` there; a
+    ``ValueError`` from it refuses the bundle as ``wrong_shape``).  ``party``: the receiver's own party name.
     ``min_version``: refuse older versions (replayed bundles). ``system`` / ``base``: refuse a
     bundle whose signed header names another system id / base checkpoint digest (or none).
     ``max_bytes``: the payload's cap, checked before it is copied (``too_large``; default: the
@@ -200,6 +211,11 @@ def unpack_bundle(payload: Any, *, key: bytes, expected_shapes: Mapping[str, tup
     except Exception as e:  # SafetensorError and friends
         raise BundleRejected("unparseable", f"tensors unreadable: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
 
+    if callable(expected_shapes):  # shapes that follow the signed meta (e.g. a round's larger CR: ``a_out``)
+        try:
+            expected_shapes = expected_shapes(meta)
+        except (ValueError, TypeError) as e:
+            raise BundleRejected("wrong_shape", f"bundle meta names no shape this party takes: {e}") from None
     if expected_shapes is not None:
         missing = sorted(set(expected_shapes) - set(state))
         extra = sorted(set(state) - set(expected_shapes))

@@ -1,0 +1,279 @@
+"""Continuous adaptation, without the network: the drift detectors and the round scheduler from
+synthetic signals, the server's health window, the CR policy and a version of another CR
+carried by the rollout (device, server), and the adaptation service's rounds (channel, domain)."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from edge_emulator.adapter.drift import (ChannelDetector, DomainDetector, DriftConfig, DriftState, HoldDetector,
+                                         health_votes)
+from edge_emulator.adapter.rounds import CrPolicy, RoundScheduler, Trigger, accuracy_around, symbols_per_frame
+from edge_emulator.config import SystemConfig
+from edge_emulator.models import EdgeInferenceSystem
+from edge_emulator.server.health import HealthMonitor, median_bandwidth, mmd2_unbiased
+from edge_emulator.transport import RejectCounter, encode, pack_bundle
+
+KEY = bytes(range(32))
+K, A_IN, C = 4, 32, 5
+
+
+def make_system(seed: int = 0, cr: float = 0.25) -> EdgeInferenceSystem:
+    torch.manual_seed(seed)
+    cfg = SystemConfig(num_classes=C, classes=[f"c{i}" for i in range(C)], num_devices=K, backbone="resnet18",
+                       feature_dim=A_IN, cr=cr, snr_db=[10.0] * K)
+    return EdgeInferenceSystem(cfg, None).eval()
+
+
+# --------------------------------------------------------------------------- the state machines
+def test_hold_detector_needs_the_hold_time_and_forgets_a_short_excursion():
+    h = HoldDetector(5.0)
+    assert h.update(True, 0.0) is DriftState.SUSPECT
+    assert h.update(True, 4.9) is DriftState.SUSPECT
+    assert h.update(False, 5.0) is DriftState.STABLE  # back within before the hold: nothing
+    assert h.update(True, 6.0) is DriftState.SUSPECT
+    assert h.update(True, 10.9, settled=True) is DriftState.SUSPECT
+    assert h.update(True, 11.0, settled=False) is DriftState.SUSPECT  # not settled yet
+    assert h.update(True, 11.5) is DriftState.DRIFTED
+    assert h.update(False, 12.0) is DriftState.DRIFTED  # stays until reset
+    h.reset()
+    assert h.state is DriftState.STABLE
+
+
+def _feed(det, values_per_link, t0=0.0):
+    t, st = t0, None
+    for row in values_per_link:
+        st = det.update(row, t)
+        t += 1.0
+    return st, t
+
+
+def test_channel_detector_fires_on_a_held_settled_fade_of_one_link_only():
+    rng = np.random.default_rng(0)
+    det = ChannelDetector(4, DriftConfig(snr_hold_s=6.0))
+    calm = [[5.0 + rng.normal(0, 0.1) for _ in range(4)] for _ in range(20)]
+    st, t = _feed(det, calm)
+    assert st is DriftState.STABLE and det.ref[1] == pytest.approx(5.0, abs=0.3)
+    assert det.thr[1] == pytest.approx(3.0)  # the floor: 4 x 0.1 dB spread is below it
+    # link 2 fades through a ramp (the server's window turning over) to -15 dB
+    ramp = [[5.0, x, 5.0, 5.0] for x in (1.0, -6.0, -12.0, -14.5)] + [[5.0, -15.0, 5.0, 5.0]] * 12
+    states = []
+    for row in ramp:
+        states.append(det.update(row, t))
+        t += 1.0
+    assert states[0] is DriftState.SUSPECT and DriftState.DRIFTED in states
+    first = states.index(DriftState.DRIFTED)
+    assert first >= 6  # the hold time at least
+    assert det.drifted_links() == [1]
+    assert det.current()[1] == pytest.approx(-15.0) and det.current()[0] == pytest.approx(5.0)
+
+
+def test_channel_detector_ignores_noise_and_one_spike():
+    rng = np.random.default_rng(1)
+    det = ChannelDetector(2, DriftConfig(snr_hold_s=3.0))
+    rows = [[5 + rng.normal(0, 0.5), 0 + rng.normal(0, 0.5)] for _ in range(60)]
+    rows[30] = [-20.0, 0.0]  # one outlying report
+    states = [det.update(r, float(i)) for i, r in enumerate(rows)]
+    assert DriftState.DRIFTED not in states
+    # the threshold grows with the reference's spread (z x sd) when that is above the floor
+    noisy = ChannelDetector(1, DriftConfig(snr_threshold_db=0.5, z=4.0))
+    for i, x in enumerate([0.0, 2.0, -2.0, 1.0, -1.0]):
+        noisy.update([x], float(i))
+    assert noisy.thr[0] == pytest.approx(4.0 * np.std([0.0, 2.0, -2.0, 1.0, -1.0], ddof=1))
+
+
+def _health(conf=0.9, ent=0.3, kept=0.95, mmd=0.0, n=64, ref_n=64, version=1.0, **kw):
+    h = {"version": version, "window": 64.0, "n": float(n), "ref_n": float(ref_n), "epsilon": 0.6,
+         "confidence": conf, "confidence_sd": 0.1, "ref_confidence": 0.9, "ref_confidence_sd": 0.1,
+         "entropy": ent, "entropy_sd": 0.2, "ref_entropy": 0.3, "ref_entropy_sd": 0.2,
+         "kept": kept, "kept_sd": 0.2, "ref_kept": 0.95, "ref_kept_sd": 0.2,
+         "mmd": mmd, "mmd_null": 0.01, "mmd_null_sd": 0.005}
+    h.update(kw)
+    return h
+
+
+def test_health_votes_thresholds_are_z_standard_errors_of_the_reference():
+    se = np.sqrt(0.1 ** 2 / 64 + 0.1 ** 2 / 64)
+    assert health_votes(_health(conf=0.9 - 3.9 * se), 4.0)["confidence"] is False
+    assert health_votes(_health(conf=0.9 - 4.1 * se), 4.0)["confidence"] is True
+    assert health_votes(_health(conf=0.99), 4.0)["confidence"] is False  # better is never a drift
+    assert health_votes(_health(mmd=0.01 + 4.1 * 0.005), 4.0)["mmd"] is True
+    assert health_votes(_health(n=10), 4.0) is None  # the window is not full yet
+
+
+def test_domain_detector_needs_two_votes_a_hold_and_a_quiet_channel():
+    det = DomainDetector(DriftConfig(domain_hold_s=5.0))
+    bad = _health(conf=0.6, ent=1.0, kept=0.5, mmd=0.5)
+    one = _health(mmd=0.5)  # only the MMD: not enough
+    assert det.update(one, 1, 0.0) is DriftState.STABLE
+    assert det.update(bad, 1, 1.0, channel_quiet=False) is DriftState.STABLE  # a link is moving: wait
+    assert det.update(bad, 2, 2.0) is DriftState.STABLE  # health of another version than the live one
+    assert det.update(bad, 1, 3.0) is DriftState.SUSPECT
+    assert det.update(bad, 1, 8.0) is DriftState.DRIFTED
+    assert det.votes == {"confidence": True, "entropy": True, "kept": True, "mmd": True}
+
+
+# --------------------------------------------------------------------------- the scheduler
+def test_rounds_never_overlap_and_one_request_waits():
+    s = RoundScheduler([], None)
+    assert s.request(Trigger.CHANNEL, 1.0, "link 2", [5, -15, 5, 5]) == "ready"
+    req = s.take()
+    s.open(Trigger.CHANNEL, 1.0, req["reason"], {"snr_db": req["snr_db"]})
+    with pytest.raises(RuntimeError, match="never overlap"):
+        s.open(Trigger.DOMAIN, 2.0, "x", {})
+    assert s.request(Trigger.CHANNEL, 2.0, "link 3", [5, -15, -15, 5]) == "queued"
+    assert s.take() is None  # a round is open
+    assert s.request(Trigger.DOMAIN, 3.0, "health") == "merged"  # domain replaces the pending channel request
+    assert s.request(Trigger.CHANNEL, 4.0, "link 1") == "merged" and s.pending["trigger"] == "domain"
+    s.close("committed", 5.0, version=2)
+    assert s.rounds[0]["outcome"] == "committed" and s.rounds[0]["ended_at"] == 5.0
+    nxt = s.take()
+    assert nxt["trigger"] == "domain" and s.pending is None
+    r = s.open(Trigger.DOMAIN, 6.0, nxt["reason"], {})
+    assert r["number"] == 2
+
+
+def test_a_pending_channel_request_the_last_round_covered_is_dropped():
+    s = RoundScheduler([], None)
+    s.open(Trigger.DOMAIN, 0.0, "x", {})
+    s.request(Trigger.CHANNEL, 1.0, "link 2", [5.0, -15.0])
+    s.close("committed", 2.0)
+    assert s.drop_superseded([5.0, -14.0], 3.0) and s.pending is None
+    s.request(Trigger.CHANNEL, 3.0, "link 2", [5.0, -15.0])
+    assert not s.drop_superseded([5.0, 5.0], 3.0) and s.pending is not None
+
+
+def test_cr_policy_follows_the_paper_with_a_hysteresis():
+    p = CrPolicy()
+    assert p.choose([5, -15, 5, 5], 0.1, 0.1) == 0.1  # UDA + KD, same CR
+    assert p.choose([5, -17, 5, 5], 0.1, 0.1) == 0.25  # below -16 dB: the larger CR
+    assert p.choose([5, -12, 5, 5], 0.25, 0.1) == 0.25  # between: keep
+    assert p.choose([5, -5, 5, 5], 0.25, 0.1) == 0.1  # above -10 dB: back
+    assert CrPolicy(enabled=False).choose([-20] * 4, 0.1, 0.1) == 0.1
+    cfg = make_system().cfg
+    assert symbols_per_frame(cfg, cfg.a_out) == K * cfg.a_out
+
+
+def test_accuracy_around_scores_the_version_before_and_after_each_round():
+    preds = [{"version": 1, "pred": 0, "label": 0 if i % 2 else 1, "t_decision": 90.0 + i * 0.1} for i in range(100)]
+    preds += [{"version": 2, "pred": 0, "label": 0, "t_decision": 102.0 + i * 0.1} for i in range(50)]
+    out = accuracy_around([{"number": 2, "trigger": "channel", "version": 2, "started_at": 100.0}], preds, 30.0)
+    assert out[0]["accuracy_before"] == pytest.approx(0.5) and out[0]["accuracy_after"] == 1.0
+    assert out[0]["labeled_before"] == 100 and out[0]["labeled_after"] == 50
+
+
+# --------------------------------------------------------------------------- the server's health
+def test_mmd_is_near_zero_for_one_distribution_and_large_for_a_shift():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(64, 8)), rng.normal(size=(64, 8))
+    bw = median_bandwidth(a)
+    same, shifted = mmd2_unbiased(a, b, bw), mmd2_unbiased(a, b + 1.0, bw)
+    assert abs(same) < 0.05 < shifted
+
+
+def test_health_monitor_captures_a_reference_per_version_then_slides():
+    rng = np.random.default_rng(0)
+    h = HealthMonitor(window=16)
+
+    def batch(n, conf, shift=0.0):
+        p = np.full((n, C), (1 - conf) / (C - 1))
+        p[:, 0] = conf
+        return p, rng.normal(size=(n, 12)) + shift
+
+    h.add(1, *batch(16, 0.9))
+    s = h.snapshot()
+    assert s["ref_n"] == 16 and s["n"] == 0 and s["ref_confidence"] == pytest.approx(0.9) and s["ref_kept"] == 1.0
+    assert s.get("mmd") is None and s["mmd_null"] is not None
+    h.add(1, *batch(16, 0.9))
+    calm = h.snapshot()
+    h.add(1, *batch(16, 0.5, shift=2.0))
+    moved = h.snapshot()
+    assert moved["confidence"] == pytest.approx(0.5) and moved["kept"] == 0.0
+    assert moved["mmd"] > calm["mmd"] + 10 * calm["mmd_null_sd"]
+    assert health_votes(moved, 4.0) is not None and sum(health_votes(moved, 4.0).values()) >= 3
+    h.add(0, *batch(4, 0.1))  # stragglers of an older version: ignored
+    assert h.snapshot()["confidence"] == pytest.approx(0.5)
+    h.add(2, *batch(4, 0.9))  # a new version: a new reference
+    assert h.snapshot()["version"] == 2 and h.snapshot()["ref_n"] == 4
+
+
+def test_server_reports_health_of_complete_frames_in_status():
+    from edge_emulator.server.core import ServerCore
+
+    system = make_system()
+    srv = ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=RejectCounter(), deadline_s=0.05,
+                     health_window=8)
+    rng = np.random.default_rng(0)
+    now = time.time()
+    for f in range(20):
+        for k in range(K if f % 5 else K - 1):  # every fifth frame misses a view: not in the health
+            srv.on_features(encode("features", frame=f, device=k, version=0, t_capture=now, t_send=now,
+                                   z=rng.normal(size=system.cfg.a_out).astype(np.float32), label=None), k)
+        srv.decode(srv.take_ready())
+    srv.decode(srv.collect(timeout=0.0, now=time.time() + 1.0))
+    h = srv.status()["info"]["health"]
+    assert h["version"] == 0 and h["ref_n"] == 8 and h["n"] == 8  # 16 complete of 20
+    json.dumps(srv.status())  # JSON-ready
+    # and the snr message's schema takes it
+    from edge_emulator.transport import decode
+    msg = decode(encode("snr", t=now, snr_db=[1.0] * K, health=h, snr_views=[3] * K), "snr")
+    assert msg["health"]["ref_n"] == 8
+
+
+# --------------------------------------------------------------------------- a version with another CR
+def test_a_version_with_a_larger_cr_is_carried_by_the_rollout_to_device_and_server():
+    """A bundle whose signed meta names another a_out: the device builds the new compressor, the
+    server decodes that version's views with the new decoder, and a view of the wrong length for
+    its version is refused (``wrong_shape``); frames never mix the two sizes."""
+    from edge_emulator.device.core import DeviceCore, device_state
+    from edge_emulator.server.core import ServerCore
+    from edge_emulator.transport import decode
+
+    base = make_system(cr=0.25)
+    big = make_system(seed=1, cr=0.5)
+    assert big.cfg.a_out == 2 * base.cfg.a_out
+    rej_d, rej_s = RejectCounter(), RejectCounter()
+    dev = DeviceCore(base, 0, key=KEY, rejects=rej_d, backbone=False)
+    srv = ServerCore(base.cfg, base.decoder.state_dict(), key=KEY, rejects=rej_s, deadline_s=0.05)
+    meta = {"a_out": big.cfg.a_out}
+    assert dev.vm.on_bundle(pack_bundle(device_state(big, 0), version=1, party="device/0", key=KEY, meta=meta)) == 1
+    dec = {n: t.contiguous() for n, t in big.decoder.state_dict().items()}
+    assert srv.vm.on_bundle(pack_bundle(dec, version=1, party="server", key=KEY, meta=meta)) == 1
+    # a bundle whose meta lies about its shape is refused
+    from edge_emulator.emulator.versioning import VersionManager
+    from edge_emulator.transport import BundleRejected
+    vm = VersionManager("server", KEY, {n: tuple(t.shape) for n, t in base.decoder.state_dict().items()},
+                        RejectCounter(), shapes_for=srv.vm.shapes_for)
+    with pytest.raises(BundleRejected) as e:
+        vm.on_bundle(pack_bundle(dec, version=1, party="server", key=KEY, meta={"a_out": base.cfg.a_out}))
+    assert e.value.reason == "wrong_shape"
+    with pytest.raises(BundleRejected):
+        vm.on_bundle(pack_bundle(dec, version=1, party="server", key=KEY, meta={"a_out": 10 ** 6}))
+    commit = {"version": 1, "switch_frame": 5, "sha256": {}}
+    dev.vm._apply_commit(commit)
+    srv.vm._apply_commit(commit)
+    f = torch.randn(A_IN)
+    sizes = {}
+    for frame in range(3, 8):
+        feat, _ = dev.process_features(frame, f)
+        m = decode(feat, "features")
+        sizes[frame] = (m["version"], len(m["z"]))
+        srv.on_features(feat, 0)
+        for k in range(1, K):  # the other devices: their own version's size
+            a = big.cfg.a_out if frame >= 5 else base.cfg.a_out
+            srv.on_features(encode("features", frame=frame, device=k, version=int(frame >= 5), t_capture=time.time(),
+                                   t_send=time.time(), z=np.ones(a, np.float32), label=None), k)
+    assert sizes == {3: (0, 8), 4: (0, 8), 5: (1, 16), 6: (1, 16), 7: (1, 16)}
+    out = srv.decode(srv.take_ready())
+    assert [(p["frame"], p["version"], p["mismatched"], p["complete"]) for p in out] == \
+        [(f, int(f >= 5), False, True) for f in range(3, 8)]
+    with pytest.raises(Exception) as e:  # a version-1 view of the old size
+        srv.on_features(encode("features", frame=9, device=1, version=1, t_capture=time.time(), t_send=time.time(),
+                               z=np.ones(base.cfg.a_out, np.float32), label=None), 1)
+    assert getattr(e.value, "reason", None) == "wrong_shape"
+    assert srv.status()["info"]["a_out"] == big.cfg.a_out
