@@ -619,7 +619,9 @@ class AdapterCore:
         r = self.sched.open_round
         self.st["rollouts"][v] = {"sha256": sha, "rollout_id": rollout_id, "trained_at": time.time(), "switch_frame": None,
                                   "cr": float(new.cfg.cr), "a_out": int(new.cfg.a_out),
-                                  "round": r["number"] if r else None,
+                                  "round": r["number"] if r else None, "trigger": r["trigger"] if r else None,
+                                  "kind": (r.get("inputs") or {}).get("step") if r else None,
+                                  "symbols_per_frame": symbols_per_frame(new.cfg, new.cfg.a_out),
                                   "history": {k: hist[k] for k in ("seconds", "implementation", "snr_target",
                                                                    "snr_target_source", "n_target") if k in hist}}
         self.sched.update(version=v, trained_at=time.time(),
