@@ -382,3 +382,26 @@ def test_the_adaptation_service_runs_channel_domain_and_larger_cr_rounds_by_itse
         assert again.teacher is not system and again.teacher.cfg.a_out == 16
     finally:
         again.close()
+
+
+def test_a_failed_drift_round_is_tried_again_a_bounded_number_of_times(tmp_path):
+    from edge_emulator.adapter.core import ROUND_ATTEMPTS, AdapterCore
+    from edge_emulator.cache import FeatureSet
+
+    system = make_system()
+    src = FeatureSet(torch.randn(8, K, A_IN), torch.arange(8) % C, "src", system.cfg.classes)
+    core = AdapterCore(system, src, tmp_path / "state", key=KEY, rejects=RejectCounter(), adapt_after=3,
+                       drift=DriftConfig())
+    try:
+        core.st["version"] = 1  # a version is live (how it got there: the test above)
+        core.set_state("committed")
+        assert core.sched.request(Trigger.CHANNEL, 1.0, "link 2", [5, -15, 5, 5]) == "ready"
+        attempts = []
+        while (r := core.poll_rounds()) is not None:
+            attempts.append(r["attempt"])
+            assert core.state == "training" and r["inputs"]["snr_db"] == [5.0, -15.0, 5.0, 5.0]
+            core.fail_training("boom")
+            assert core.state == "failed" and core.st["rounds"][-1]["outcome"] == "failed"
+        assert attempts == list(range(1, ROUND_ATTEMPTS + 1)) and core.sched.pending is None
+    finally:
+        core.close()
