@@ -66,6 +66,9 @@ def read_config(path: Path) -> dict[str, Any]:
 
 
 def load_head(system: EdgeInferenceSystem, state: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
+    """Load the compressors and decoder of ``state``. Tensors of the link (``channel.*``: the SNR
+    buffers that links once held) are the links' state, not weights: they are ignored."""
+    state = {k: v for k, v in state.items() if not k.startswith("channel.")}
     own = system.head_state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))

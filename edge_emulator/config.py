@@ -72,6 +72,17 @@ class SystemConfig:
     rsin_r: int = 3
     hidden: int = 256  # decoder width
     feature_norm: bool | None = None  # standardise backbone features (None: on for weights 'none')
+    # the link model (channels/fading.py; checked where the link is built, models/system.make_channel):
+    # block fading none | rayleigh | rician, its K-factor (linear), coherence (frames), receiver CSI
+    # perfect | estimated (LS on `pilots` pilots), log-normal shadowing sigma (dB). Older checkpoints
+    # lack these fields: they load as AWGN links. `snr_db` is the SNR the system is trained at (the
+    # checkpoint's record); a call at another SNR passes it (forward_features(..., snr_db=...)).
+    fading: str = "none"
+    rician_k: float = 4.0
+    coherence: int = 1
+    csi: str = "perfect"
+    pilots: int = 4
+    shadowing_db: float = 0.0
 
     def __post_init__(self) -> None:
         self.validate()

@@ -73,7 +73,7 @@ def test_dasein_beats_test_d_at_a_harsh_target_snr():
         res = run_job(AdaptJob("dasein", _sys(0.5), cfg, snr_target=[-15.0] * K), src, tgt)
         ada = res.system
         assert [r["stage"] for r in res.candidates[0].history["epochs"]] == ["s1"] * 12 + ["s2"] * 8
-        assert ada.channel.snr_db.tolist() == [-15.0] * K and base.channel.snr_db.tolist() == [-15.0] * K
+        assert ada.cfg.snr_db == [-15.0] * K and base.cfg.snr_db == [-15.0] * K  # the deployed SNR, recorded
         gains.append(_acc(ada, tgt) - _acc(base, tgt))
     assert min(gains) > 0.03 and sum(gains) / len(gains) > 0.06, gains
 
@@ -88,7 +88,7 @@ def test_every_method_runs(method):
         rows = c.history["epochs"]
         assert len(rows) == (3 if method == "dasein" else 2)
         assert all("loss" in r and "train_accuracy" in r for r in rows)
-        assert not c.system.training and c.system.channel.snr_db.tolist() == [-5.0] * K
+        assert not c.system.training and c.system.cfg.snr_db == [-5.0] * K
 
 
 def test_digital_dasein_uses_e_f_10_by_default():

@@ -61,43 +61,55 @@ def test_noise_var_definition():
 
 @pytest.mark.parametrize("snr_db", [-15.0, 0.0, 5.0])
 def test_awgn_measured_snr(snr_db):
-    ch = AWGNChannel(snr_db, num_devices=1, generator=gen(1))
+    ch = AWGNChannel(num_devices=1)
     z = unit_power((1000, 1, 1000), gen(2))
-    err = measured_snr_db(z, ch(z)) - snr_db
+    err = measured_snr_db(z, ch(z, snr_db, gen(1))) - snr_db
     assert err.abs().max() < 0.2, err
 
 
 def test_awgn_per_device_snr_and_eval_mode():
     snrs = [-10.0, 0.0, 5.0, 20.0]
-    ch = AWGNChannel(snrs, num_devices=4, generator=gen(3)).eval()  # noise is physical: eval too
-    assert torch.allclose(ch.noise_var, snr_db_to_noise_var(snrs).float())
+    ch = AWGNChannel(num_devices=4).eval()  # noise is physical: eval too
     z = unit_power((500, 4, 500), gen(4))
-    err = measured_snr_db(z, ch(z)) - torch.tensor(snrs)
+    err = measured_snr_db(z, ch(z, snrs, gen(3))) - torch.tensor(snrs)
     assert err.abs().max() < 0.2, err
 
-    ch.set_snr(7.0)  # the KD step changes the SNR of a trained system
-    assert torch.allclose(ch.noise_var, torch.full((4,), 10 ** -0.7))
-    with pytest.raises(ValueError, match="per-device SNRs"):
-        ch.set_snr([1.0, 2.0])
+    # the SNR is an argument of each call: another call at 7 dB, nothing stored in between
+    err = measured_snr_db(z, ch(z, 7.0, gen(5))) - 7.0
+    assert err.abs().max() < 0.2, err
+    assert list(ch.state_dict()) == [] and list(ch.buffers()) == []
+    with pytest.raises(ValueError, match="does not fit"):
+        ch(z, [1.0, 2.0])
     with pytest.raises(ValueError, match=r"\[B, 4"):
-        ch(torch.zeros(2, 3, 5))
+        ch(torch.zeros(2, 3, 5), 0.0)
+
+
+def test_awgn_per_frame_snr():
+    """``snr_db [B, K]``: each frame at its own SNR (an SNR schedule), noise power per frame."""
+    z = torch.zeros(2_000, 2, 200)
+    snr = torch.tensor([[0.0, 10.0]] * 1_000 + [[-10.0, 20.0]] * 1_000)
+    n0 = AWGNChannel(2)(z, snr, gen(6)).pow(2).mean(-1)  # [B, K]
+    assert torch.allclose(n0[:1_000].mean(0), torch.tensor([1.0, 0.1]), rtol=0.02)
+    assert torch.allclose(n0[1_000:].mean(0), torch.tensor([10.0, 0.01]), rtol=0.02)
 
 
 def test_awgn_generator_reproducible():
     z = torch.zeros(4, 2, 8)
-    a = AWGNChannel(0.0, 2, generator=gen(5))(z)
-    b = AWGNChannel(0.0, 2, generator=gen(5))(z)
-    assert torch.equal(a, b) and not torch.equal(a, AWGNChannel(0.0, 2, generator=gen(6))(z))
+    ch = AWGNChannel(2)
+    a, b = ch(z, 0.0, gen(5)), ch(z, 0.0, gen(5))
+    assert torch.equal(a, b) and not torch.equal(a, ch(z, 0.0, gen(6)))
+    with pytest.raises(ValueError, match="no fading gains"):
+        ch(z, 0.0, gen(5), torch.ones(4, 2))
 
 
 def test_complex_awgn_power_split():
-    ch = ComplexAWGN([0.0, 10.0], num_devices=2, generator=gen(7))
-    n = ch(torch.zeros(100, 2, 2000, dtype=torch.complex64))
+    ch = ComplexAWGN(num_devices=2)
+    n = ch(torch.zeros(100, 2, 2000, dtype=torch.complex64), [0.0, 10.0], gen(7))
     n0 = n.abs().pow(2).mean(dim=(0, 2))
     assert torch.allclose(n0, torch.tensor([1.0, 0.1]), rtol=0.02)  # total N0
     assert torch.allclose(n.real.var(dim=(0, 2)), n0 / 2, rtol=0.02)  # N0/2 per real dim
     with pytest.raises(ValueError, match="complex"):
-        ch(torch.zeros(1, 2, 3))
+        ch(torch.zeros(1, 2, 3), 0.0)
 
 
 # --- quantizer (eqs. 17, 18, 22, 23) --------------------------------------------------------
@@ -193,7 +205,7 @@ def test_qpsk_gray_ber_matches_theory():
     snrs = [0.0, 4.0, 8.0]  # QPSK: Es/N0 = SNR, BER = Q(sqrt(2 Eb/N0)) = Q(sqrt(Es/N0))
     n_bits = 400_000
     b = torch.randint(0, 2, (1, 3, n_bits), generator=gen(10))
-    y = ComplexAWGN(snrs, 3, generator=gen(11))(Mapper("qpsk")(b))
+    y = ComplexAWGN(3)(Mapper("qpsk")(b), snrs, gen(11))
     errors = (Demapper("qpsk")(y) != b).sum(dim=(0, 2))
     for k, snr in enumerate(snrs):
         assert_rate(int(errors[k]), n_bits, qfunc(math.sqrt(10 ** (snr / 10))))
@@ -207,7 +219,7 @@ def test_16qam_gray_ser_and_ber_match_theory():
     ber_approx = p_axis / 2  # Gray: ~one bit of the 2 per axis wrong per axis error
     n_sym = 200_000
     b = torch.randint(0, 2, (1, 1, 4 * n_sym), generator=gen(12))
-    y = ComplexAWGN(snr, 1, generator=gen(13))(Mapper("16qam")(b))
+    y = ComplexAWGN(1)(Mapper("16qam")(b), snr, gen(13))
     b_hat = Demapper("16qam")(y)
     sym_err = (b_hat != b).view(n_sym, 4).any(-1).sum()
     assert_rate(int(sym_err), n_sym, ser_theory)
@@ -228,53 +240,53 @@ def features(a: int = 5, k: int = 2) -> torch.Tensor:
 @pytest.mark.parametrize("mapping", ["gray", "natural"])
 def test_digital_eval_high_snr_equals_quantisation(bits, modulation, mapping):
     z = features(a=5)  # 5 * bits is odd for odd bits: the last symbol is padded
-    link = DigitalLink(60.0, 2, bits, modulation, mapping, generator=gen(15)).eval()
-    assert torch.equal(link(z), dac(quantize_index(z, bits), bits))
+    link = DigitalLink(2, bits, modulation, mapping).eval()
+    assert torch.equal(link(z, 60.0, gen(15)), dac(quantize_index(z, bits), bits))
 
 
 def test_digital_eval_low_snr_has_bit_errors():
     z = features()
-    link = DigitalLink([60.0, -5.0], 2, bits=3, generator=gen(16)).eval()
-    diff = link(z) != dac(quantize_index(z, 3), 3)
+    link = DigitalLink(2, bits=3).eval()
+    diff = link(z, [60.0, -5.0], gen(16)) != dac(quantize_index(z, 3), 3)
     assert not diff[:, 0].any() and diff[:, 1].any()
 
 
 def test_digital_train_surrogate_differentiable_and_noise_power():
     snrs = [-5.0, 0.0, 10.0]
-    link = DigitalLink(snrs, 3, bits=2, generator=gen(17)).train()
+    link = DigitalLink(3, bits=2).train()
     z = DigitalLink.bound(torch.randn(200, 3, 500, generator=gen(18))).requires_grad_(True)
-    z_hat = link(z)
+    z_hat = link(z, snrs, gen(17))
     (grad,) = torch.autograd.grad(z_hat.sum(), z)
     assert torch.isfinite(grad).all() and (grad != 0).any()
     # noise in index units: g(z_hat) - R_sin(g(z)), real with variance N0_k
     noise = adc_index(z_hat, 2) - rsin(adc_index(z, 2), 3)
-    assert torch.allclose(noise.detach().var(dim=(0, 2)), link.noise_var, rtol=0.03)
-    assert torch.allclose(link.noise_var, snr_db_to_noise_var(snrs).float())
+    assert torch.allclose(noise.detach().var(dim=(0, 2)), snr_db_to_noise_var(snrs).float(), rtol=0.03)
 
     # at g(z) = 0.5, i.e. z = -2/3 for 2 bits (g = 1.5 (z + 1)), R_sin's slope is 2^3, and the
     # DAC undoes g's slope: dz_hat/dz = 8
     z0 = torch.full((1, 3, 1), -2 / 3, requires_grad=True)
-    (g0,) = torch.autograd.grad(link(z0).sum(), z0)
+    (g0,) = torch.autograd.grad(link(z0, snrs, gen(19)).sum(), z0)
     assert torch.allclose(g0, torch.full_like(g0, 8.0), rtol=1e-4)
 
 
-def test_digital_set_snr():
-    link = DigitalLink(0.0, 2)
-    link.set_snr([3.0, 13.0])
-    assert torch.allclose(link.noise_var, torch.tensor([10**-0.3, 10**-1.3]))
+def test_digital_snr_goes_into_each_call():
+    """No SNR is stored in the link: the same block at 3 and 13 dB, per call."""
+    link = DigitalLink(2, bits=2).train()
+    z = DigitalLink.bound(torch.randn(400, 2, 500, generator=gen(20)))
+    for snrs in ([3.0, 13.0], [13.0, 3.0]):
+        noise = adc_index(link(z, snrs, gen(21)), 2) - rsin(adc_index(z, 2), 3)
+        assert torch.allclose(noise.var(dim=(0, 2)), snr_db_to_noise_var(snrs).float(), rtol=0.03)
 
 
 # --- build_channel --------------------------------------------------------------------------
 
 
 def test_build_channel_kinds():
-    analog = build_channel("analog", 5.0, 3)
-    digital = build_channel(
-        "digital", [1.0, 2.0, 3.0], 3, bits=4, modulation="16qam", mapping="natural", r=2
-    )
+    analog = build_channel("analog", 3)
+    digital = build_channel("digital", 3, bits=4, modulation="16qam", mapping="natural", r=2)
     assert isinstance(analog, AWGNChannel) and isinstance(digital, DigitalLink)
     assert digital.bits == 4 and digital.r == 2 and digital.mapper.m == 4
-    assert digital.noise_var.shape == analog.noise_var.shape == (3,)
+    assert analog.num_devices == digital.num_devices == 3
 
 
 @pytest.mark.parametrize(
@@ -282,13 +294,12 @@ def test_build_channel_kinds():
     [
         (dict(kind="optical"), "unknown channel kind"),
         (dict(bits=0), "bits must be >= 1"),
-        (dict(snr_db=[1.0, 2.0]), "expected one SNR or 3 per-device SNRs, got 2"),
         (dict(modulation="8psk"), "unknown modulation"),
         (dict(modulation="32qam"), "unknown modulation"),
         (dict(mapping="random"), "unknown mapping"),
     ],
 )
 def test_build_channel_errors(kwargs, match):
-    args = dict(kind="digital", snr_db=0.0, num_devices=3) | kwargs
+    args = dict(kind="digital", num_devices=3) | kwargs
     with pytest.raises(ValueError, match=match):
         build_channel(**args)

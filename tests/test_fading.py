@@ -20,7 +20,6 @@ from typer.testing import CliRunner
 from edge_emulator.channels import (
     AWGNChannel,
     FadingAnalogLink,
-    FadingChannel,
     FadingDigitalLink,
     FadingModel,
     ScheduleError,
@@ -217,16 +216,17 @@ def test_digital_surrogate_is_differentiable_and_noisier_in_fades():
     assert err[1_000:].mean() > 10 * err[:1_000].mean()
 
 
-def test_fading_channel_keeps_the_old_contract():
-    ch = build_channel("digital", [0.0, 5.0], 2, bits=3, fading=FadingModel("rayleigh"), csi="estimated")
-    assert isinstance(ch, FadingChannel) and isinstance(ch.link, FadingDigitalLink)
-    assert torch.allclose(ch.noise_var, torch.tensor([1.0, 10 ** -0.5]))
-    ch.set_snr(20.0)
+def test_build_channel_gives_the_stateless_fading_blocks():
+    ch = build_channel("digital", 2, bits=3, fading=FadingModel("rayleigh"), csi="estimated")
+    assert isinstance(ch, FadingDigitalLink) and ch.bits == 3 and ch.csi == "estimated"
     z = torch.tanh(torch.randn(8, 2, 5, generator=gen(15)))
-    assert ch.eval()(z, gen(16)).shape == z.shape and not ch.link.training
-    assert isinstance(build_channel("analog", 5.0, 2), AWGNChannel)  # unchanged without fading
-    with pytest.raises(ValueError, match="input"):
-        ch(torch.zeros(8, 3, 5))
+    assert ch.eval()(z, [0.0, 5.0], gen(16)).shape == z.shape
+    assert list(ch.buffers(recurse=False)) == []  # the SNR and the gains go into the call
+    assert isinstance(build_channel("analog", 2, fading=FadingModel("rayleigh")), FadingAnalogLink)
+    assert isinstance(build_channel("analog", 2), AWGNChannel)  # AWGN without fading
+    assert isinstance(build_channel("analog", 2, fading=FadingModel("none")), AWGNChannel)
+    with pytest.raises(ValueError, match="does not fit"):
+        ch(torch.zeros(8, 3, 5), [0.0, 5.0])
 
 
 @pytest.mark.parametrize("kwargs, message", [

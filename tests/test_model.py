@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from edge_emulator.channels import snr_db_to_noise_var
 from edge_emulator.config import ConfigError, SystemConfig
 from edge_emulator.models import EdgeInferenceSystem, WeightsError, build_extractor, normalize_power
 from edge_emulator.views import split_views, view_offsets
@@ -63,8 +64,9 @@ def test_device_side_plus_server_side_equals_joint_forward():
     system = EdgeInferenceSystem(cfg, extractor).eval()
     views = torch.randint(0, 255, (2, 4, 3, 150, 150), dtype=torch.uint8)
     with torch.no_grad():
-        joint = system(views)
-        sent = [system.device_link(k)(system.device_encode(k, views[:, k]).unsqueeze(1)).squeeze(1) for k in range(4)]
+        joint = system(views, snr_db=cfg.snr_db)
+        sent = [system.device_link(k)(system.device_encode(k, views[:, k]).unsqueeze(1), snr_db=cfg.snr_db[k]).squeeze(1)
+                for k in range(4)]
         split = system.server_decode(torch.stack(sent, dim=1))
     torch.testing.assert_close(split, joint, rtol=1e-5, atol=1e-5)
 
@@ -74,7 +76,7 @@ def test_noisy_split_matches_joint_with_the_same_noise():
     system = EdgeInferenceSystem(_cfg(snr_db=[0.0, 5.0, 10.0, -5.0])).eval()
     f = torch.randn(8, 4, 512)
     z = system.encode_features(f)
-    noise = torch.randn_like(z) * system.channel.noise_var.sqrt().view(1, 4, 1)
+    noise = torch.randn_like(z) * snr_db_to_noise_var(system.cfg.snr_db).float().sqrt().view(1, 4, 1)
     joint = system.server_decode(z + noise)
     per_device = torch.stack([system.device_compress(k, f[:, k]) + noise[:, k] for k in range(4)], 1)
     torch.testing.assert_close(system.server_decode(per_device), joint)

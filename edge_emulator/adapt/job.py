@@ -21,6 +21,7 @@ the target is wrapped in :class:`UnlabeledSet`. Evaluation noise comes from its 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import math
 import time
@@ -173,8 +174,9 @@ def _step2(job: AdaptJob, source, target, cands: list[Candidate], context: dict)
 
 
 def deploy(system: nn.Module, snr_db: Sequence[float]) -> nn.Module:
-    system.set_snr(list(snr_db))
-    system.cfg.snr_db = [float(s) for s in snr_db]
+    """The finished model, its config recording the SNR it is deployed at (what a saved checkpoint and
+    the emulator's links start from; every evaluation here passes its SNR explicitly)."""
+    system.cfg = dataclasses.replace(system.cfg, snr_db=[float(s) for s in snr_db])
     return system.eval()
 
 
@@ -183,21 +185,19 @@ def logits_of(system: nn.Module, x: Tensor, snr_db: Sequence[float], seed: int, 
               return_received: bool = False, batch_size: int = 512):
     """Logits (and received features) of ``system`` on features ``x [N, K, a_in]`` at ``snr_db``.
 
-    The noise comes from a CPU generator seeded with ``seed``; the system's own SNR is restored.
+    The noise (and fading gains) come from a CPU generator seeded with ``seed``; the system is not
+    changed (its SNR is an argument of each call, not a state).
     """
-    old = [float(v) for v in system.channel.snr_db.tolist()]
-    system.set_snr(list(snr_db))
     was = system.training
     system.eval()
     gen = torch.Generator().manual_seed(int(seed))
     outs, zs = [], []
     try:
         for i in range(0, x.shape[0], batch_size):
-            lo, z = system.forward_features(x[i:i + batch_size].to(device), True, gen)
+            lo, z = system.forward_features(x[i:i + batch_size].to(device), True, gen, snr_db=list(snr_db))
             outs.append(lo.cpu())
             zs.append(z.flatten(1).cpu())
     finally:
-        system.set_snr(old)
         system.train(was)
     logits = torch.cat(outs)
     return (logits, torch.cat(zs)) if return_received else logits
@@ -265,12 +265,8 @@ def accuracy_draws(system: nn.Module, data, snr_db: Sequence[float], seed: int, 
 def _view_logits(system: nn.Module, data, snr_db, seed: int, device: str) -> Tensor:
     from ..training.loop import predict
 
-    old = [float(v) for v in system.channel.snr_db.tolist()]
-    system.set_snr(list(snr_db))
-    try:
-        logits, _ = predict(system.to(device), data, device=device, generator=torch.Generator().manual_seed(seed))
-    finally:
-        system.set_snr(old)
+    logits, _ = predict(system.to(device), data, device=device, generator=torch.Generator().manual_seed(seed),
+                        snr_db=list(snr_db))
     return logits
 
 

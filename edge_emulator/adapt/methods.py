@@ -11,6 +11,7 @@ The others are deployed as they are at the target SNR by the job (``job.py``).
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -80,7 +81,7 @@ def _progress(context: dict | None) -> Callable | None:
 def _run(systems: list[EdgeInferenceSystem], source, target, members: Sequence[Member], loss_fn, *, epochs: int,
          snr_db, stage: str, context, extra: nn.Module | None = None, grad_clip=None, seed_offset: int = 0):
     cfg = members[0].cfg
-    heads = StackedHeads(systems)
+    heads = with_link(StackedHeads(systems), systems[0].cfg)
     extractor = systems[0].extractor if cfg.finetune_backbone else None
     hists = train_stacked(heads, source, unlabeled(target), pools=[mb.pool for mb in members],
                           seeds=[mb.cfg.seed + seed_offset for mb in members], snr_db=snr_db,
@@ -90,6 +91,15 @@ def _run(systems: list[EdgeInferenceSystem], source, target, members: Sequence[M
     for s in systems:
         s.cpu().eval()
     return hists
+
+
+def with_link(heads: StackedHeads, system_cfg: SystemConfig) -> StackedHeads:
+    """``heads`` over the systems' link: their fading block when ``system_cfg`` asks for one
+    (``heads.channel_block``, used by ``StackedHeads.link``), else the AWGN / surrogate link."""
+    from ..models.system import is_fading, make_channel
+
+    heads.channel_block = make_channel(system_cfg) if is_fading(system_cfg) else None
+    return heads
 
 
 def _lambdas(members: Sequence[Member], name: str) -> Tensor:
@@ -178,10 +188,9 @@ def step2(teachers: Sequence[EdgeInferenceSystem], source, target, members: Sequ
     e_f = members[0].cfg.e_f(teachers[0].cfg.channel)
     cfg = _check_shared(members, e_f)
     students = [copy.deepcopy(t) for t in teachers]
-    for s in students:
-        s.cfg.snr_db = [float(v) for v in snr_target]
-        s.set_snr(snr_target)
-    teacher = StackedHeads(teachers).to(cfg.device).eval()
+    for s in students:  # a new model, trained at the target SNR: its config records that SNR
+        s.cfg = dataclasses.replace(s.cfg, snr_db=[float(v) for v in snr_target])
+    teacher = with_link(StackedHeads(teachers), teachers[0].cfg).to(cfg.device).eval()
     for p in teacher.parameters():
         p.requires_grad_(False)
     t_noise = noise_of(teachers[0].cfg.snr_db, cfg.device)

@@ -579,8 +579,8 @@ def classify(source_system, features: FeatureSet, snr_db: Sequence[float], seed:
 
     system = copy.deepcopy(source_system).cpu()
     system.extractor = None
-    system.set_snr(list(snr_db))
-    logits, _ = predict(system, features, device="cpu", generator=torch.Generator().manual_seed(int(seed)))
+    logits, _ = predict(system, features, device="cpu", generator=torch.Generator().manual_seed(int(seed)),
+                        snr_db=list(snr_db))
     return logits
 
 

@@ -135,8 +135,16 @@ class StackedHeads(nn.Module):
         """The training link of each model: AWGN (eq. 3) or the digital surrogate (eqs. 23-24).
 
         ``noise_var [K]`` (the links' noise power, shared by the M models); model m's noise comes
-        from ``generators[m]``.
+        from ``generators[m]``. Over a fading link (``self.channel_block``, the systems' fading block
+        that adapt.methods sets when ``cfg.fading`` / ``cfg.csi`` ask for one) model m's gains and
+        noise come from ``generators[m]`` too (channels/fading.py, stacked models), the digital link
+        through its surrogate with the post-equalisation noise power.
         """
+        block = getattr(self, "channel_block", None)
+        if block is not None:
+            snr_db = -10.0 * torch.log10(noise_var.double().cpu())  # [K] dB, shared by the M models
+            gens = list(generators)
+            return block.surrogate(z, snr_db, gens) if self.digital else block(z, snr_db, gens)
         std = noise_var.to(z.dtype).sqrt().view(1, 1, -1, 1)
         noise = torch.stack([torch.randn(z.shape[1:], generator=g, dtype=z.dtype) for g in generators]).to(z.device)
         noise = std * noise

@@ -1,22 +1,23 @@
 """Channel blocks of the edge inference system (docs/ARCHITECTURE.md, "Channel block contract").
 
-Every channel maps ``z [B, K, a] -> z_hat [B, K, a]``, is built from ``snr_db`` (one float or K
-floats, dB) and exposes ``set_snr`` and a ``[K]`` ``noise_var``. The fading blocks (fading.py) are
-stateless instead: the SNR, the gains and the generator go into each call; ``FadingChannel`` wraps
-one in the contract above. ``schedule.py`` parses per-link SNR trajectories (``--snr-schedule``).
+Every channel block is stateless (Sionna style) and maps
+``block(z [B, K, a], snr_db, generator=None[, gains]) -> z_hat [B, K, a]``: the block holds the
+*model* of the link (AWGN, digital modem, fading kind, CSI mode); the *state* of the links -- their
+SNR in dB (one float, K floats, or per frame ``[B, K]``) and, for fading blocks, their gains -- and
+the ``torch.Generator`` of the noise go into every call. ``build_channel`` picks the block of a
+configuration; ``schedule.py`` parses per-link SNR trajectories (``--snr-schedule``).
 """
 
 from __future__ import annotations
 
 from torch import nn
 
-from .awgn import SNR, AWGNChannel, ComplexAWGN, snr_db_to_noise_var, snr_vector
+from .awgn import SNR, AWGNChannel, ComplexAWGN, noise_power, snr_db_to_noise_var, snr_vector
 from .digital import DigitalLink, check_link_args
 from .fading import (
     CSI_MODES,
     FADING_KINDS,
     FadingAnalogLink,
-    FadingChannel,
     FadingDigitalLink,
     FadingModel,
     draw_gains,
@@ -32,7 +33,6 @@ __all__ = [
     "CSI_MODES",
     "FADING_KINDS",
     "FadingAnalogLink",
-    "FadingChannel",
     "FadingDigitalLink",
     "FadingModel",
     "ScheduleError",
@@ -55,6 +55,7 @@ __all__ = [
     "index_to_bits",
     "quantize_index",
     "rsin",
+    "noise_power",
     "snr_db_to_noise_var",
     "snr_vector",
 ]
@@ -62,8 +63,7 @@ __all__ = [
 
 def build_channel(
     kind: str,
-    snr_db: SNR,
-    num_devices: int,
+    num_devices: int | None = None,
     bits: int = 2,
     modulation: str = "qpsk",
     mapping: str = "gray",
@@ -72,20 +72,20 @@ def build_channel(
     csi: str = "perfect",
     pilots: int = 4,
 ) -> nn.Module:
-    """``AWGNChannel`` for ``kind="analog"`` (eq. 3), ``DigitalLink`` for ``"digital"``.
+    """The stateless block of a link: ``AWGNChannel`` for ``kind="analog"`` (eq. 3), ``DigitalLink``
+    for ``"digital"`` (eqs. 17-24); with ``fading`` (a :class:`FadingModel` other than plain AWGN) or
+    ``csi="estimated"``, ``FadingAnalogLink`` / ``FadingDigitalLink`` (fading.py). Every one is
+    called as ``block(z, snr_db, generator[, gains])``.
 
     The digital arguments are validated for both kinds so a bad configuration fails early.
-    ``fading`` (a :class:`FadingModel`, or ``csi="estimated"``) returns a :class:`FadingChannel`
-    around ``FadingAnalogLink`` / ``FadingDigitalLink`` with the same contract instead.
     """
     if kind not in KINDS:
         raise ValueError(f"unknown channel kind {kind!r}: use one of {KINDS}")
     check_link_args(bits, r, modulation, mapping)
-    if fading is not None or csi != "perfect":
+    if (fading is not None and not fading.is_awgn) or csi != "perfect":
         model = fading if fading is not None else FadingModel("none")
-        link = (FadingAnalogLink(model, csi, pilots) if kind == "analog"
+        return (FadingAnalogLink(model, csi, pilots) if kind == "analog"
                 else FadingDigitalLink(model, csi, pilots, bits, modulation, mapping, r))
-        return FadingChannel(link, snr_db, num_devices)
     if kind == "analog":
-        return AWGNChannel(snr_db, num_devices)
-    return DigitalLink(snr_db, num_devices, bits, modulation, mapping, r)
+        return AWGNChannel(num_devices)
+    return DigitalLink(num_devices, bits, modulation, mapping, r)

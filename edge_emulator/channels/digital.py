@@ -34,10 +34,11 @@ def surrogate_link(z: Tensor, noise: Tensor, bits: int, r: int = 3) -> Tensor:
 
 
 class DigitalLink(nn.Module):
-    """Per-device digital link, ``forward(z [B, K, a]) -> z_hat [B, K, a]``.
+    """Per-device digital link, ``forward(z [B, K, a], snr_db, generator) -> z_hat [B, K, a]``.
 
     ``z`` must already be bounded to ``(-1, 1)`` by :meth:`bound` (tanh); ``g`` maps that range
-    onto ``[0, 2^bits - 1]``. Device ``k`` has ``N0_k = 10 ** (-SNR_k / 10)`` (``noise_var``).
+    onto ``[0, 2^bits - 1]``. Link ``k`` has ``N0_k = 10 ** (-SNR_k / 10)`` at the call's ``snr_db``
+    (stateless: the SNR and the generator go into every call).
 
     * ``self.training`` -- the paper's surrogate (eqs. 23-24): ``z~_id = R_sin(g(z), r)``, plus
       *real* Gaussian noise of variance ``N0_k`` (the complex link noise power) in index units,
@@ -50,23 +51,18 @@ class DigitalLink(nn.Module):
 
     def __init__(
         self,
-        snr_db: SNR,
-        num_devices: int,
+        num_devices: int | None = None,
         bits: int = 2,
         modulation: str = "qpsk",
         mapping: str = "gray",
         r: int = 3,
-        generator: torch.Generator | None = None,
     ):
         super().__init__()
-        if bits < 1:
-            raise ValueError(f"bits must be >= 1, got {bits}")
-        if r < 1:
-            raise ValueError(f"r must be >= 1, got {r}")
+        check_link_args(bits, r, modulation, mapping)
         self.bits, self.r = int(bits), int(r)
         self.mapper = Mapper(modulation, mapping)
         self.demapper = Demapper(modulation, mapping)
-        self.awgn = ComplexAWGN(snr_db, num_devices, generator=generator)
+        self.awgn = ComplexAWGN(num_devices)
         self.num_devices = self.awgn.num_devices
 
     @staticmethod
@@ -74,37 +70,20 @@ class DigitalLink(nn.Module):
         """Bounded compressor output ``tanh(z)`` in ``(-1, 1) = (z_min, z_max)``."""
         return torch.tanh(z)
 
-    @property
-    def noise_var(self) -> Tensor:
-        """``[K]`` complex-noise power ``N0_k``; also the surrogate's real-noise variance."""
-        return self.awgn.noise_var
-
-    @property
-    def snr_db(self) -> Tensor:
-        return self.awgn.snr_db
-
-    @property
-    def generator(self) -> torch.Generator | None:
-        return self.awgn.generator
-
-    def set_snr(self, snr_db: SNR) -> None:
-        """Change the SNR of all links (float) or of each link (``K`` floats)."""
-        self.awgn.set_snr(snr_db)
-
-    def forward(self, z: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """``generator``: this call's noise (default the block's own, else the global RNG)."""
+    def forward(self, z: Tensor, snr_db: SNR, generator: torch.Generator | None = None, gains=None) -> Tensor:
+        """``snr_db``: the links' SNR of this call; ``generator``: its noise (None: the global RNG)."""
         self.awgn._check(z)
-        g = generator or self.generator
-        return self._surrogate(z, g) if self.training else self._transmit(z, g)
+        self.awgn._no_gains(gains)
+        return self._surrogate(z, snr_db, generator) if self.training else self._transmit(z, snr_db, generator)
 
-    def _surrogate(self, z: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        return surrogate_link(z, self.awgn._std(z) * randn_like(z, generator), self.bits, self.r)
+    def _surrogate(self, z: Tensor, snr_db: SNR, generator: torch.Generator | None = None) -> Tensor:
+        return surrogate_link(z, self.awgn._std(z, snr_db) * randn_like(z, generator), self.bits, self.r)
 
     @torch.no_grad()
-    def _transmit(self, z: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    def _transmit(self, z: Tensor, snr_db: SNR, generator: torch.Generator | None = None) -> Tensor:
         idx = quantize_index(z, self.bits, Z_MIN, Z_MAX)  # [B, K, a]
         b = index_to_bits(idx, self.bits).flatten(-2)  # [B, K, a * bits]
-        y = self.awgn(self.mapper(b), generator)  # [B, K, ceil(a * bits / m)]
+        y = self.awgn(self.mapper(b), snr_db, generator)  # [B, K, ceil(a * bits / m)]
         b_hat = self.demapper(y, num_bits=b.shape[-1])
         idx_hat = bits_to_index(b_hat.unflatten(-1, (-1, self.bits)))
         return dac(idx_hat, self.bits, Z_MIN, Z_MAX).to(z.dtype)

@@ -60,9 +60,9 @@ tensor broadcastable to ``[M, B, K]`` (e.g. ``[M, 1, K]``: one SNR set per model
 ``[M, B, K]``. A single generator for ``[M, B, K, a]`` draws everything in one go (M independent
 channels, faster, but not the per-model streams).
 
-The stateful wrapper :class:`FadingChannel` gives a fading block the old channel contract
-(``set_snr``, ``noise_var``, ``forward(z, generator)``) for code that holds SNR in the channel;
-``build_channel(..., fading=FadingModel(...))`` returns it.
+``build_channel(kind, K, ..., fading=FadingModel(...))`` returns these blocks; the system
+(models/system.py) builds its link from its configuration and passes the SNR (and the generator) of
+every call through, like the AWGN blocks (awgn.py).
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ import torch
 from torch import Tensor, nn
 
 from ..config import ConfigError
-from .awgn import SNR, _PerDeviceNoise
+from .awgn import SNR, noise_power
 from .digital import Z_MAX, Z_MIN, check_link_args, surrogate_link
 from .modem import Demapper, Mapper, bits_to_index, index_to_bits
 from .quantizer import dac, quantize_index
@@ -192,23 +192,6 @@ def draw_gains(model: FadingModel, batch_shape: Sequence[int], num_links: int,
         s_db = model.shadowing_db * _randn((*lead, ns, k), generator, _real_dtype(dtype), device)
         h = h * _blocks(torch.pow(10.0, s_db / 20.0), size, frames).to(dtype)
     return h
-
-
-def noise_power(snr_db: SNR, shape: Sequence[int], dtype: torch.dtype = torch.float32,
-                device: torch.device | str | None = None) -> Tensor:
-    """Noise power ``N0 = 10 ** (-snr_db / 10)`` broadcast to ``shape = [..., B, K]``.
-
-    ``snr_db``: a float, K floats, or a tensor broadcastable to ``shape`` (per frame / per model);
-    ``+inf`` is a noiseless link; NaN and ``-inf`` are refused.
-    """
-    snr = torch.as_tensor(snr_db, dtype=torch.float64).detach()
-    if torch.isnan(snr).any() or (snr == float("-inf")).any():
-        raise ValueError(f"SNR values must be dB numbers (or +inf for a noiseless link), got {snr.flatten().tolist()[:8]}")
-    try:
-        n0 = torch.broadcast_to(torch.pow(10.0, -snr / 10.0), tuple(shape))
-    except RuntimeError:
-        raise ValueError(f"SNR of shape {tuple(snr.shape)} does not fit links of shape {tuple(shape)} [..., B, K]") from None
-    return n0.to(device=device, dtype=dtype)
 
 
 def ls_estimate(gains: Tensor, snr_db: SNR, pilots: int, generator: torch.Generator | None = None) -> Tensor:
@@ -366,28 +349,3 @@ class FadingDigitalLink(_FadingBlock):
 
     def extra_repr(self) -> str:
         return f"{super().extra_repr()}, bits={self.bits}, r={self.r}"
-
-
-class FadingChannel(_PerDeviceNoise):
-    """The old channel contract around a stateless fading block: holds the links' SNR (``set_snr``,
-    ``noise_var``, ``snr_db`` buffers) and calls ``link(z, snr_db=self.snr_db, generator, gains)``.
-
-    ``forward(z [B, K, a], generator=None, gains=None)``; train / eval mode reach the wrapped block.
-    """
-
-    def __init__(self, link: FadingAnalogLink | FadingDigitalLink, snr_db: SNR, num_devices: int,
-                 generator: torch.Generator | None = None):
-        super().__init__(snr_db, num_devices, generator)
-        self.link = link
-
-    @property
-    def model(self) -> FadingModel:
-        return self.link.model
-
-    def bound(self, z: Tensor) -> Tensor:
-        return torch.tanh(z)
-
-    def forward(self, z: Tensor, generator: Generators = None, gains: Tensor | None = None) -> Tensor:
-        if z.dim() == 3:
-            self._check(z)
-        return self.link(z, snr_db=self.snr_db.double(), generator=generator or self.generator, gains=gains)

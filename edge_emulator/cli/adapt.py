@@ -10,12 +10,13 @@ import numpy as np
 import typer
 
 from ._app import app, console, friendly, note, print_table, setup_logging
+from .options import Link
 from .options import (DEFAULT_SNR_SOURCE, Adaptation, BitsOpt, Channel, ChannelOpt, CrOpt, Features, GridOpt, KDOpt,
                       Method, SelectOpt, SnrSourceOpt, SnrTargetOpt, VerboseOpt, resolve_select, takes)
 
 
 def _load(data, source, target, *, backbone, weights, seed, cr, channel, bits, snr_s, num_devices, finetune,
-          max_per_class, cache_dir, device):
+          max_per_class, cache_dir, device, link=None):
     """(folder, source set, target set, SystemConfig, extractor, weights identity) for the job."""
     from ..config import SystemConfig
     from ..models.extractor import FEATURE_DIMS
@@ -27,7 +28,7 @@ def _load(data, source, target, *, backbone, weights, seed, cr, channel, bits, s
     check_domain(folder, target)
     sys_cfg = SystemConfig(num_classes=len(folder.classes), classes=list(folder.classes), num_devices=num_devices,
                            backbone=backbone, weights=weights, feature_dim=FEATURE_DIMS[backbone], cr=cr,
-                           channel=channel, snr_db=snr_s, bits=bits)
+                           channel=channel, snr_db=snr_s, bits=bits, **(link or {}))
     ex = make_extractor(backbone, weights, seed=seed)
     if finetune:
         sys_cfg.feature_norm = False
@@ -44,11 +45,14 @@ def _summary(rows: list[dict], key: str) -> tuple[float, float]:
 
 
 def _metrics(job, result, rows, *, source, target, data_root, weights_id, seconds) -> dict[str, Any]:
+    from ..channels.link import link_record
+
     kept = [r for r in rows if r["chosen"]] or rows
     mean, std = _summary(kept, "target_accuracy")
     smean, sstd = _summary(kept, "source_accuracy")
     return {"method": job.method, "source": source, "target": target, "data": data_root,
             "system": job.system.to_dict(), "snr_db_source": list(job.system.snr_db), "snr_db_target": job.target_snr,
+            "link": link_record(job.system),
             "weights": weights_id, "settings": job.cfg.to_dict(), "select": job.select, "grid": job.grid,
             "seeds": sorted({r["seed"] for r in rows}), "target_accuracy": mean, "target_accuracy_std": std,
             "target_accuracy_per_seed": [r["target_accuracy"] for r in kept], "source_accuracy": smean,
@@ -59,10 +63,11 @@ def _metrics(job, result, rows, *, source, target, data_root, weights_id, second
 
 @app.command()
 @friendly
-@takes(feat=Features, ad=Adaptation)
+@takes(feat=Features, ad=Adaptation, link=Link)
 def adapt(
     feat: Features,
     ad: Adaptation,
+    link: Link,
     method: Method = typer.Option(Method.dasein, "--method", help="The adaptation method"),
     source: str = typer.Option(..., "--source", help="Labeled source domain"),
     target: str = typer.Option(..., "--target", help="Unlabeled target domain (labels only for reporting)"),
@@ -106,11 +111,12 @@ def adapt(
     k = 4
     snr_s = parse_snr(snr_source, k)
     snr_t = parse_snr(snr_target, k) if snr_target is not None else snr_s
+    link_kw = link.overrides()  # the link model (fading, CSI, ...) of training and evaluation alike
     weights = feat.resolve(say=note)
     folder, src, tgt, sys_cfg, ex = _load(feat.data, source, target, backbone=feat.backbone, weights=weights,
                                           seed=seed, cr=cr, channel=channel, bits=bits, snr_s=snr_s, num_devices=k,
                                           finetune=finetune_backbone, max_per_class=feat.max_per_class,
-                                          cache_dir=feat.cache_dir, device=feat.compute)
+                                          cache_dir=feat.cache_dir, device=feat.compute, link=link_kw)
     job = AdaptJob(method, sys_cfg, cfg, seeds=seeds, snr_target=snr_t, select=validator, grid=g)
     ctx = {"folder": folder, "source_domain": source, "target_domain": target, "max_per_class": feat.max_per_class,
            "cache_dir": feat.cache_dir, "extractor": ex if not finetune_backbone else None, "out": out}

@@ -8,6 +8,7 @@ from typing import List, Optional
 import typer
 
 from ._app import app, console, friendly, note, setup_logging
+from .options import Link
 from .options import (Adaptation, Channel, ChannelOpt, EpsilonOpt, EvalDrawsOpt, Features, FinetuneEpochsOpt, KDOpt,
                       AdaptEpochsOpt, Lambda1Opt, Lambda2Opt, Validator, VerboseOpt, takes)
 
@@ -78,7 +79,6 @@ def table(
     epsilon: EpsilonOpt = None,
     eval_draws: EvalDrawsOpt = None,
     report_only: bool = typer.Option(False, "--report-only", help="Train nothing: summarise the stored results"),
-    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Units trained side by side in worker processes (one torch thread each; on a CPU, one per core)"),
     verbose: VerboseOpt = False,
 ) -> None:
     """All transfer tasks at CR 0.1, 5 dB: Test-d, DANN, DASEIN-S1 (paper, dsan, auto), DASEIN [, SC-DA]; mean ± std."""
@@ -96,16 +96,17 @@ def table(
               columns=[m.strip() for m in columns.split(",")] if columns else None, grid=grid, validator=validator,
               scda_tasks=[scda_tasks] if scda_tasks else None, cr=cr, snr=snr_source, bits=bits,
               backbone=feat.backbone, weights=weights, cache_dir=feat.cache_dir, max_per_class=feat.max_per_class,
-              device=feat.compute, report_only=report_only, overrides=ov, jobs=jobs)
+              device=feat.compute, report_only=report_only, overrides=ov)
     console.print((out / "table.md").read_text())
 
 
 @experiment_app.command("snr-sweep")
 @friendly
-@takes(feat=Features, ad=Adaptation)
+@takes(feat=Features, ad=Adaptation, link=Link)
 def snr_sweep(
     feat: Features,
     ad: Adaptation,
+    link: Link,
     out: Path = typer.Option(Path("runs/snr-sweep"), "--out"),
     seeds: int = SeedsOpt,
     tasks: str = TaskOpt,
@@ -124,8 +125,10 @@ def snr_sweep(
     crs_v, snrs_v = _floats(crs, "--crs"), _floats(snrs, "--snrs")
     ideal = None if ideal_snrs in (None, "none") else _floats(ideal_snrs, "--ideal-snrs")
     methods = ("test-d", "dann", "dasein-s1", "dasein") + (() if ideal_snrs == "none" else ("ideal",))
+    link_kw = link.overrides()  # every model trained and evaluated over this link model
     kw = _sweep_args(verbose, seeds, feat, ad)
     run_snr_sweep(out=out, seeds=seeds, task=tasks, crs=crs_v, snrs=snrs_v, snr_source=snr_source, channel=channel,
+                  link=link_kw,
                   bits=bits, kd_directions=[d.strip() for d in kd_directions.split(",") if d.strip()], methods=methods,
                   ideal_snrs=ideal, **kw)
     console.print((out / "snr-sweep.md").read_text())

@@ -140,6 +140,33 @@ KDOpt = Annotated[Optional[KDDirection], typer.Option("--kd-direction", help="KD
 SelectOpt = Annotated[Optional[Select], typer.Option("--select", help="Label-free model selection of DASEIN's step 1: auto (= im), none, or a validator")]
 GridOpt = Annotated[Optional[str], typer.Option("--grid", help="Candidates of --select, e.g. 'lambda_uda=0,0.1,0.5,1;epochs=30,100' (AdaptConfig fields)")]
 
+FadingOpt = Annotated[Optional[Fading], typer.Option("--fading", help="Block fading of every link (default none; eval: the checkpoint's); the SNR is then the average SNR Es/N0")]
+RicianKOpt = Annotated[Optional[float], typer.Option("--rician-k", help="Rician K-factor, linear (LOS over scattered power; default 4)")]
+CoherenceOpt = Annotated[Optional[int], typer.Option("--coherence", help="Coherence time in frames: consecutive frames share one gain (default 1)")]
+CSIOpt = Annotated[Optional[CSI], typer.Option("--csi", help="Receiver's gain for zero-forcing: perfect, or estimated (LS on --pilots pilots); default perfect")]
+PilotsOpt = Annotated[Optional[int], typer.Option("--pilots", help="Pilot symbols per frame for --csi estimated (default 4)")]
+ShadowingOpt = Annotated[Optional[float], typer.Option("--shadowing-db", "--shadowing", help="Log-normal shadowing sigma in dB (default 0: none)")]
+
+
+@dataclass
+class Link:
+    """The link model of the analog and the digital link (channels/fading.py, channels/link.py):
+    block fading, its coherence, the receiver's CSI, shadowing. A flag not given is None: the default
+    (AWGN) for a new model, the checkpoint's link for `eval`."""
+
+    fading: FadingOpt = None
+    rician_k: RicianKOpt = None
+    coherence: CoherenceOpt = None
+    csi: CSIOpt = None
+    pilots: PilotsOpt = None
+    shadowing_db: ShadowingOpt = None
+
+    def overrides(self) -> dict[str, Any]:
+        """The flags given, as SystemConfig fields; a bad value is refused at once (ConfigError)."""
+        from ..channels.link import link_overrides
+
+        return link_overrides(**{k: value(v) for k, v in dataclasses.asdict(self).items()})
+
 
 @dataclass
 class Features:

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Optional
 
 import typer
 
 from ._app import app, console, friendly, note, print_table, setup_logging
+from .options import Link, value
 from .options import (CSI, DEFAULT_SNR_SOURCE, DEFAULT_SOURCE_EPOCHS, BitsOpt, CacheDirOpt, Channel, ChannelOpt, CrOpt, DataOpt, Fading,
                       Features, Interp, KOpt, LinkSnrOpt, MaxPerClassOpt, Modulation, SeedOpt, SnrSourceOpt,
                       SourceEpochsOpt, VerboseOpt, takes)
@@ -15,9 +17,10 @@ from .options import (CSI, DEFAULT_SNR_SOURCE, DEFAULT_SOURCE_EPOCHS, BitsOpt, C
 
 @app.command()
 @friendly
-@takes(feat=Features)
+@takes(feat=Features, link=Link)
 def train(
     feat: Features,
+    link: Link,
     source: Optional[str] = typer.Option(None, "--source", help="Labeled source domain (default: render / photo / the first)"),
     out: Path = typer.Option(Path("runs/source"), "--out", help="Checkpoint directory"),
     cr: CrOpt = 0.1,
@@ -38,23 +41,27 @@ def train(
 
     setup_logging(verbose)
     snr_db = parse_snr(snr_source, devices)
+    link_kw = link.overrides()  # the link model trained over (checked before any work)
     feat.check()
     m = run_train(data=feat.data, source=source, out=out, backbone=feat.backbone, weights=feat.weights, cr=cr,
                   snr_db=snr_db, channel=channel, bits=bits, num_devices=devices,
                   train_cfg=TrainConfig(epochs=source_epochs, batch_size=batch_size, seed=seed, device=feat.compute,
                                         finetune_backbone=finetune_backbone),
-                  max_per_class=feat.max_per_class, cache_dir=feat.cache_dir, modulation=modulation,
+                  max_per_class=feat.max_per_class, cache_dir=feat.cache_dir, modulation=modulation, link=link_kw,
                   say=note)
     rows = [{"domain": m["source"] + " (source, held out)", "accuracy": m["source_accuracy"]}]
     rows += [{"domain": d, "accuracy": a} for d, a in m["target_accuracy"].items()]
-    print_table(f"{feat.backbone} CR {cr} {channel} SNR {snr_source} dB", rows)
+    fading = "" if m["link"]["kind"] == "none" else f", {m['link']['kind']} fading"
+    print_table(f"{feat.backbone} CR {cr} {channel}{fading} SNR {snr_source} dB", rows)
     console.print(f"features {m['feature_seconds']:.1f} s (extraction {m['extract_seconds']:.1f} s), "
                   f"training {m['train_seconds']:.1f} s; checkpoint and metrics.json in {out}")
 
 
 @app.command("eval")
 @friendly
+@takes(link=Link)
 def eval_cmd(
+    link: Link,
     checkpoint: Path = typer.Option(..., "--checkpoint", help="Checkpoint directory from `train` or `adapt`"),
     data: DataOpt = None,
     domain: str = typer.Option(..., "--domain", help="Domain to evaluate on"),
@@ -65,12 +72,6 @@ def eval_cmd(
     max_per_class: MaxPerClassOpt = None,
     cache_dir: CacheDirOpt = None,
     seed: int = typer.Option(0, "--seed", help="Seed of the channel noise (and fading gains)"),
-    fading: Fading = typer.Option(Fading.none, "--fading", help="Block fading of every link (--link-snr is then the average SNR)"),
-    rician_k: float = typer.Option(4.0, "--rician-k", help="Rician K-factor, linear (LOS over scattered power)"),
-    coherence: int = typer.Option(1, "--coherence", help="Coherence time in frames (samples of the domain, in order)"),
-    csi: CSI = typer.Option(CSI.perfect, "--csi", help="Receiver's gain for zero-forcing: perfect, or estimated (LS on --pilots pilots)"),
-    pilots: int = typer.Option(4, "--pilots", help="Pilot symbols per frame for --csi estimated"),
-    shadowing: float = typer.Option(0.0, "--shadowing", help="Log-normal shadowing sigma in dB (0: none; one draw per link)"),
     snr_schedule: Optional[str] = typer.Option(None, "--snr-schedule", help="Per-link SNR over time, e.g. 1:0s=5,60s=-15 (links 1..K, ';' between links); frame i is at t = i/--fps"),
     interp: Interp = typer.Option(Interp.step, "--snr-interp", help="--snr-schedule between points: step or linear (in dB)"),
     fps: float = typer.Option(4.0, "--fps", help="Frames per second of the evaluated stream (for --snr-schedule)"),
@@ -81,8 +82,8 @@ def eval_cmd(
 
     setup_logging(verbose)
     r = run_eval(checkpoint=checkpoint, data=data, domain=domain, snr=link_snr, channel=channel, bits=bits, out=out,
-                 max_per_class=max_per_class, cache_dir=cache_dir, seed=seed, fading=fading, rician_k=rician_k,
-                 coherence=coherence, csi=csi, pilots=pilots, shadowing_db=shadowing,
+                 max_per_class=max_per_class, cache_dir=cache_dir, seed=seed,
+                 **{k: value(v) for k, v in dataclasses.asdict(link).items()},  # None: the checkpoint's link
                  snr_schedule=snr_schedule, interp=interp, fps=fps)
     fd = r.get("fading")
     link = "awgn" if fd is None else fd["kind"] + (f" K={fd['k_factor']:g}" if fd["kind"] == "rician" else "") + f", {fd['csi']} CSI"

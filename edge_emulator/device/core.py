@@ -69,7 +69,7 @@ class DeviceCore:
         self.extractor = system.extractor.eval() if backbone else None
         self.compressor = system.compressors.devices[k].eval()
         self.snr_db = float(self.cfg.snr_db[k] if snr_db is None else snr_db)
-        self.link = system.device_link(k, self.snr_db).eval()
+        self.link = system.device_link(k).eval()  # stateless: the SNR goes into each call
         self.offer_every = int(offer_every)
         self.noise = torch.Generator().manual_seed(seed * 1009 + k)  # this device's channel-noise draws
         # the frozen source feature standardisation of this device (random-init backbones only)
@@ -92,12 +92,6 @@ class DeviceCore:
         self.offers = 0
         self.last_frame: int | None = None
         self.stages = StageTimes(DEVICE_STAGES)  # where a frame's time goes on this device
-
-    def set_snr(self, snr_db: float) -> None:
-        """This device's link SNR (dB) from the next frame on: a scenario's fade (device/plan.py)."""
-        self.snr_db = float(snr_db)
-        if hasattr(self.link, "set_snr"):  # a link block that holds its SNR (else it is passed per call)
-            self.link.set_snr([self.snr_db])
 
     def _load(self, version: int, state: dict) -> None:
         w = state["compressor.linear.weight"]
@@ -125,7 +119,7 @@ class DeviceCore:
         f = f.float().unsqueeze(0)
         fn = (f - self.mean) / self.std if self.norm else f
         z = self.compressor(fn)  # [1, a_out], unit power (tanh-bounded for digital)
-        z_hat = self.link(z.unsqueeze(1), generator=self.noise)[0, 0]  # the one-device link expects [B, 1, a]
+        z_hat = self.link(z.unsqueeze(1), snr_db=self.snr_db, generator=self.noise)[0, 0]  # link expects [B, 1, a]
         self.stages.add("compressor", time.perf_counter() - t)
         return z_hat
 

@@ -112,11 +112,12 @@ def load_domains(data: str | None, domains: Sequence[str] | None, *, backbone: s
 
 
 def system_config(classes: list[str], *, backbone: str, weights: str, cr: float, channel: str, bits: int,
-                  snr_db: float | Sequence[float], num_devices: int = 4) -> SystemConfig:
+                  snr_db: float | Sequence[float], num_devices: int = 4, **link: Any) -> SystemConfig:
+    """``link``: the link model's fields (fading, csi, ...; channels/link.py), default AWGN."""
     snr = [float(snr_db)] * num_devices if isinstance(snr_db, (int, float)) else [float(s) for s in snr_db]
     return SystemConfig(num_classes=len(classes), classes=list(classes), num_devices=num_devices, backbone=backbone,
                         weights=weights, feature_dim=FEATURE_DIMS[backbone], cr=cr, channel=channel, snr_db=snr,
-                        bits=bits)
+                        bits=bits, **link)
 
 
 def fit(method: str, system_cfg: SystemConfig, source, target, cfg, snr_target=None):

@@ -16,6 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from ..adapt import AdaptConfig
+from ..channels.link import is_fading, link_overrides, link_record
 from ..config import ConfigError, write_json
 from ..metrics import confusion_matrix, plot_confusion
 from ..progress import progress_bar
@@ -24,6 +25,27 @@ from .common import (ResultStore, accuracy_at, command_line, distil, fit, load_d
 from .table import parse_tasks
 
 SWEEP_SNRS = (-20.0, -15.0, -10.0, -5.0, 0.0, 5.0)
+
+
+def channel_key(channel: str, link: dict) -> str:
+    """The channel part of a sweep's result keys: ``analog`` for AWGN (the keys of earlier runs), else
+    ``analog-rayleigh``, with ``-k4`` (Rician K), ``-coh8``, ``-est4`` (estimated CSI, pilots),
+    ``-sh6`` (shadowing dB) where set."""
+    from ..config import SystemConfig
+
+    c = SystemConfig(num_classes=2, feature_dim=1, **link)
+    if not is_fading(c):
+        return channel
+    parts = [channel, c.fading]
+    if c.fading == "rician":
+        parts.append(f"k{c.rician_k:g}")
+    if c.coherence != 1:
+        parts.append(f"coh{c.coherence}")
+    if c.csi == "estimated":
+        parts.append(f"est{c.pilots}")
+    if c.shadowing_db:
+        parts.append(f"sh{c.shadowing_db:g}")
+    return "-".join(parts)
 
 
 def _setup(data, out, task, backbone, weights, cache_dir, max_per_class, device, show_progress):
@@ -77,10 +99,15 @@ def run_snr_sweep(*, data: str | None, out: Path, seeds: int = 1, task: str = "p
                   methods: Sequence[str] = ("test-d", "dann", "dasein-s1", "dasein", "ideal"),
                   ideal_snrs: Sequence[float] | None = None, backbone: str = "mobilenet_v2", weights: str = "imagenet",
                   cache_dir: Path | None = None, max_per_class: int | None = None, device: str = "cpu",
-                  show_progress: bool | None = None) -> dict:
+                  show_progress: bool | None = None, link: dict | None = None) -> dict:
+    """``link``: the link model of every model's training and evaluation (SystemConfig link fields,
+    channels/link.py; None: AWGN). Fading results are stored under their own keys (``snr/analog-
+    rayleigh/...``), so an AWGN sweep and a fading sweep may share an ``out`` folder."""
     for d in kd_directions:
         if d not in ("hinton", "paper"):
             raise ConfigError(f"unknown KD direction {d!r}; choose hinton or paper")
+    link = link_overrides(**(link or {}))
+    chan = channel_key(channel, link)
     folder, sets, weights_id, src, tgt, store = _setup(data, out, task, backbone, weights, cache_dir, max_per_class,
                                                        device, show_progress)
     out = Path(out)
@@ -94,10 +121,10 @@ def run_snr_sweep(*, data: str | None, out: Path, seeds: int = 1, task: str = "p
             train = sets[src]  # the job holds out cfg.val_fraction itself, seeded
             for ci, cr in enumerate(crs):
                 sys_cfg = system_config(classes, backbone=backbone, weights=weights, cr=cr, channel=channel,
-                                        bits=bits, snr_db=snr_source)
+                                        bits=bits, snr_db=snr_source, **link)
                 base = AdaptConfig.from_preset(preset, epochs=epochs, seed=s, device=device,
                                                finetune_epochs=finetune_epochs, **(overrides or {}))
-                pre = f"snr/{channel}/cr{_fmt(cr)}"
+                pre = f"snr/{chan}/cr{_fmt(cr)}"
                 for m in ("test-d", "dann"):
                     if m not in methods:
                         continue
@@ -126,10 +153,10 @@ def run_snr_sweep(*, data: str | None, out: Path, seeds: int = 1, task: str = "p
                 bar(done, info=f"seed {s} CR {cr}")
             if "ideal" in methods:
                 for v in ideal_snrs:
-                    key = f"snr/{channel}/ideal/snr{_fmt(v)}/seed{s}"
+                    key = f"snr/{chan}/ideal/snr{_fmt(v)}/seed{s}"
                     if store.get(key) is None:
                         sys_cfg = system_config(classes, backbone=backbone, weights=weights, cr=1.0, channel=channel,
-                                                bits=bits, snr_db=v)
+                                                bits=bits, snr_db=v, **link)
                         cfg = copy.deepcopy(base)
                         system, hist, secs = fit("dasein-s1", sys_cfg, train, target, cfg, snr_target=[v] * 4)
                         acc = accuracy_at(system, target, v, s)[0]
@@ -137,8 +164,9 @@ def run_snr_sweep(*, data: str | None, out: Path, seeds: int = 1, task: str = "p
                                         "target_accuracy": acc, "history": thin_history(hist["epochs"])})
                         log_line(out, f"{key}: {100 * acc:.1f} % ({secs:.0f} s)")
     summary = summarize_snr_sweep(out, src=src, tgt=tgt, classes=classes, sets=sets, seeds=seeds, crs=crs, snrs=snrs,
-                                  ideal_snrs=ideal_snrs, channel=channel, kd_directions=kd_directions,
+                                  ideal_snrs=ideal_snrs, channel=chan, kd_directions=kd_directions,
                                   settings={"task": f"{src}->{tgt}", "snr_db_source": snr_source, "channel": channel,
+                                            "link": link_record(sys_cfg),
                                             "bits": bits, "epochs": base.epochs, "seeds": seeds, "backbone": backbone,
                                             "preset": preset, "overrides": overrides or {},
                                             "weights": weights_id, "crs": list(crs), "snrs": snrs,

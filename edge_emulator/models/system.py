@@ -3,7 +3,8 @@
 The two sides can run separately, as the emulator's processes do:
 
 - device side, device k: ``device_encode(k, view)`` = E_CCE^k(E_SRE(view)) (the channel input
-  z^k), then ``device_link(k)(z)`` is that device's own link (AWGN or digital modem);
+  z^k), then ``device_link(k)(z, snr_db, generator)`` is that device's own link (AWGN, digital
+  modem, or their fading versions: ``cfg.fading``);
 - server side: ``server_decode(z_hat)`` concatenates the K received features in device order and
   applies D.
 
@@ -16,12 +17,11 @@ The extractor is optional: with a frozen backbone the CPU path works from cached
 
 from __future__ import annotations
 
-from typing import Sequence
-
 import torch
 from torch import nn
 
 from ..channels import build_channel
+from ..channels.link import check_link, is_fading, link_model  # noqa: F401 (is_fading: re-exported)
 from ..config import SystemConfig
 from .compressor import DeviceCompressors
 from .decoder import Decoder
@@ -29,9 +29,14 @@ from .normalizer import FeatureNormalizer
 from .extractor import FEATURE_DIMS, build_extractor, preprocess
 
 
-def make_channel(cfg: SystemConfig, snr_db: Sequence[float] | None = None) -> nn.Module:
-    snr = list(cfg.snr_db if snr_db is None else snr_db)
-    return build_channel(cfg.channel, snr, len(snr), bits=cfg.bits, modulation=cfg.modulation, mapping=cfg.mapping, r=cfg.rsin_r)
+def make_channel(cfg: SystemConfig, num_devices: int | None = None) -> nn.Module:
+    """The stateless link block of ``cfg`` (AWGN, digital modem, or their fading versions:
+    channels/link.py) for ``num_devices`` links (default K). It holds no SNR: callers pass
+    ``snr_db`` to each call."""
+    check_link(cfg)
+    return build_channel(cfg.channel, cfg.num_devices if num_devices is None else num_devices, bits=cfg.bits,
+                         modulation=cfg.modulation, mapping=cfg.mapping, r=cfg.rsin_r, fading=link_model(cfg),
+                         csi=cfg.csi, pilots=cfg.pilots)
 
 
 class EdgeInferenceSystem(nn.Module):
@@ -59,12 +64,6 @@ class EdgeInferenceSystem(nn.Module):
         """Compressors + decoder: what adaptation changes when the backbone is frozen."""
         return {k: v for k, v in self.state_dict().items() if not k.startswith(("extractor.", "channel."))}
 
-    def set_snr(self, snr_db: float | Sequence[float]) -> None:
-        """Move the deployed system to other links (the KD step's target SNR)."""
-        if isinstance(snr_db, (int, float)):
-            snr_db = [float(snr_db)] * self.cfg.num_devices
-        self.channel.set_snr(list(snr_db))
-
     # -- device side ----------------------------------------------------------------------
     def extract(self, views: torch.Tensor) -> torch.Tensor:
         """[B, K, 3, h, w] views (uint8 or normalised float) -> [B, K, a_in] semantic features f."""
@@ -83,10 +82,10 @@ class EdgeInferenceSystem(nn.Module):
         """Device k: [B, a_in] backbone features -> [B, a_out] channel input z^k."""
         return self.compressors.devices[k](self.normalizer(f, device=k))
 
-    def device_link(self, k: int, snr_db: float | None = None) -> nn.Module:
-        """A one-device copy of device k's link (its own SNR, same modem settings)."""
-        snr = self.cfg.snr_db[k] if snr_db is None else snr_db
-        return make_channel(self.cfg, [snr])
+    def device_link(self, k: int) -> nn.Module:
+        """Device k's own link block (one link, the system's link model): call it with the device's
+        SNR, ``link(z [B, 1, a], snr_db=..., generator=...)``."""
+        return make_channel(self.cfg, 1)
 
     # -- server side ----------------------------------------------------------------------
     def server_decode(self, z_hat: torch.Tensor) -> torch.Tensor:
@@ -98,14 +97,19 @@ class EdgeInferenceSystem(nn.Module):
         return self.compressors(self.normalizer(f))
 
     def forward_features(self, f: torch.Tensor, return_received: bool = False,
-                         generator: torch.Generator | None = None):
+                         generator: torch.Generator | None = None, *, snr_db, gains: torch.Tensor | None = None):
         """[B, K, a_in] features -> logits (and the received z_hat for alignment losses).
 
-        ``generator``: the channel noise of this call (default: the global RNG).
+        ``snr_db``: the links' SNR of this call (one float, K floats or ``[B, K]``; the training
+        loops pass ``cfg.snr_db``, evaluation the SNR it evaluates at); ``generator``: the channel
+        noise (and fading gains) of this call (default: the global RNG); ``gains``: the fading gains
+        ``[B, K]`` of a fading link (default: drawn from ``generator``).
         """
-        z_hat = self.channel(self.encode_features(f), generator)
+        z = self.encode_features(f)
+        z_hat = self.channel(z, snr_db, generator) if gains is None else self.channel(z, snr_db, generator, gains)
         logits = self.decoder(z_hat)
         return (logits, z_hat) if return_received else logits
 
-    def forward(self, views: torch.Tensor, return_received: bool = False, generator: torch.Generator | None = None):
-        return self.forward_features(self.extract(views), return_received, generator)
+    def forward(self, views: torch.Tensor, return_received: bool = False, generator: torch.Generator | None = None,
+                *, snr_db, gains: torch.Tensor | None = None):
+        return self.forward_features(self.extract(views), return_received, generator, snr_db=snr_db, gains=gains)

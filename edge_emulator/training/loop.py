@@ -25,11 +25,13 @@ def infinite_indices(n: int, batch_size: int, generator: torch.Generator) -> Ite
 
 
 def forward(system: nn.Module, x: torch.Tensor, return_received: bool = False,
-            generator: torch.Generator | None = None):
-    """Logits from features [B, K, a_in] or from views [B, K, 3, h, w]; noise from ``generator``."""
+            generator: torch.Generator | None = None, snr_db=None):
+    """Logits from features [B, K, a_in] or from views [B, K, 3, h, w] over links at ``snr_db``
+    (None: ``system.cfg.snr_db``, the SNR the system is trained at); noise from ``generator``."""
+    snr = system.cfg.snr_db if snr_db is None else snr_db
     if x.dim() == 3:
-        return system.forward_features(x, return_received, generator)
-    return system(x, return_received, generator)
+        return system.forward_features(x, return_received, generator, snr_db=snr)
+    return system(x, return_received, generator, snr_db=snr)
 
 
 def make_optimizer(system: nn.Module, cfg: TrainConfig, extra: list[nn.Module] | None = None,
@@ -59,10 +61,11 @@ def set_train_mode(system: nn.Module, cfg: TrainConfig) -> None:
 
 @torch.no_grad()
 def predict(system: nn.Module, data, batch_size: int = 256, device: str = "cpu",
-            generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+            generator: torch.Generator | None = None, snr_db=None) -> tuple[torch.Tensor, torch.Tensor]:
     """(logits [N, C], labels [N]) for a whole FeatureSet / ViewSet, in eval mode (real modem).
 
-    ``generator``: the channel noise (a CPU ``torch.Generator``; default the global RNG).
+    ``generator``: the channel noise (a CPU ``torch.Generator``; default the global RNG);
+    ``snr_db``: the links' SNR (None: ``system.cfg.snr_db``, the SNR it is trained at).
     """
     was_training = system.training
     system.eval()
@@ -71,12 +74,13 @@ def predict(system: nn.Module, data, batch_size: int = 256, device: str = "cpu",
     for i in range(0, n, batch_size):
         idx = torch.arange(i, min(n, i + batch_size))
         x, y = data.batch(idx)
-        outs.append(forward(system, x.to(device), generator=generator).cpu())
+        outs.append(forward(system, x.to(device), generator=generator, snr_db=snr_db).cpu())
         ys.append(y)
     system.train(was_training)
     return torch.cat(outs), torch.cat(ys)
 
 
-def accuracy(system: nn.Module, data, batch_size: int = 256, device: str = "cpu") -> float:
-    logits, y = predict(system, data, batch_size, device)
+def accuracy(system: nn.Module, data, batch_size: int = 256, device: str = "cpu", snr_db=None) -> float:
+    """Accuracy at ``snr_db`` (None: the SNR the system is trained at), global-RNG noise."""
+    logits, y = predict(system, data, batch_size, device, snr_db=snr_db)
     return float((logits.argmax(1) == y).float().mean())

@@ -8,6 +8,7 @@ from typing import Any, Callable
 
 import torch
 
+from ..channels.link import link_overrides, link_record
 from ..checkpoint import save_checkpoint
 from ..config import ConfigError, SystemConfig, TrainConfig, write_json
 from ..data import DatasetError
@@ -23,12 +24,15 @@ def run_train(*, data: str | None, source: str | None, out: Path, backbone: str 
               cr: float = 0.1, snr_db: list[float] | None = None, channel: str = "analog", bits: int = 2,
               num_devices: int = 4, train_cfg: TrainConfig | None = None, max_per_class: int | None = None,
               cache_dir: Path | None = None, show_progress: bool | None = None, modulation: str = "qpsk",
+              link: dict[str, Any] | None = None,
               builtin_per_class: int = 60, say: Callable[[str], Any] = print) -> dict[str, Any]:
     """``weights``: auto | imagenet | none | PATH, resolved (after every other check) by
     :func:`~edge_emulator.models.extractor.resolve_weights`, which ``say``s what it found."""
     train_cfg = train_cfg or TrainConfig()
     train_cfg.validate()
     snr_db = snr_db if snr_db is not None else [5.0] * num_devices
+    # the link model (--fading, --csi, ...: channels/link.py; None: AWGN), trained over and kept in the checkpoint
+    link = link_overrides(**(link or {}))
     # Validate the whole configuration before any work (the classes come with the data).
     SystemConfig(num_classes=2, num_devices=num_devices, backbone=backbone, weights=weights,
                  feature_dim=1, cr=cr, channel=channel, snr_db=snr_db, bits=bits, modulation=modulation)
@@ -40,7 +44,7 @@ def run_train(*, data: str | None, source: str | None, out: Path, backbone: str 
     torch.manual_seed(train_cfg.seed)  # compressor / decoder initialisation is reproducible by seed
     ex = make_extractor(backbone, weights, seed=train_cfg.seed)
     system = build_system(folder, ex, backbone=backbone, weights=weights, cr=cr, channel=channel, snr_db=snr_db,
-                          bits=bits, num_devices=num_devices, finetune=train_cfg.finetune_backbone,
+                          bits=bits, num_devices=num_devices, finetune=train_cfg.finetune_backbone, **link,
                           modulation=modulation)
     domains = [source] + [d for d in folder.domains if d != source]
     if train_cfg.finetune_backbone:
@@ -64,6 +68,7 @@ def run_train(*, data: str | None, source: str | None, out: Path, backbone: str 
         "source_accuracy": accuracy(system, val if val is not None else train, device=train_cfg.device),
         "source_train_accuracy": accuracy(system, train, device=train_cfg.device),
         "target_accuracy": acc,
+        "link": link_record(system.cfg),
         "data": str(folder.root),
         "backbone": backbone, "weights": ex.identity, "cr": cr, "a_out": system.cfg.a_out, "channel": channel,
         "bits": bits, "snr_db": system.cfg.snr_db, "epochs": train_cfg.epochs, "batch_size": train_cfg.batch_size,
