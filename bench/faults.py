@@ -171,7 +171,9 @@ class Faults:
         if name == "adapter":
             return ["adapter", "--checkpoint", str(self.ckpt), "--state-dir", str(self.state), "--adapt-after",
                     str(self.adapt_after), "--adapt-epochs", str(a.adapt_epochs), "--finetune-epochs",
-                    str(a.finetune_epochs), "--seed", str(a.seed), "--data", str(self.data), *stats, *self.common()]
+                    str(a.finetune_epochs), "--seed", str(a.seed), "--data", str(self.data),
+                    "--no-drift",  # faults, not drift: one round per adapter state, as this run is built on
+                    *stats, *self.common()]
         k = name.split("-")[1]
         return ["device", "--checkpoint", str(self.ckpt), "--index", k, "--fps", f"{a.fps:g}", "--t0", str(self.t0),
                 "--data", str(self.data), "--domain", "clutter", "--seed", str(a.seed), *stats,

@@ -277,3 +277,131 @@ def test_a_version_with_a_larger_cr_is_carried_by_the_rollout_to_device_and_serv
                                z=np.ones(base.cfg.a_out, np.float32), label=None), 1)
     assert getattr(e.value, "reason", None) == "wrong_shape"
     assert srv.status()["info"]["a_out"] == big.cfg.a_out
+
+
+# --------------------------------------------------------------------------- the adaptation service's rounds
+def _offer(frame: int, k: int, f: np.ndarray, version: int = 0) -> bytes:
+    return encode("offer", frame=frame, device=k, version=version, f=f.astype(np.float16), t=time.time())
+
+
+def _collect(core, frames, rng, shift=0.0):
+    for fr in frames:
+        for k in range(K):
+            core.on_offer(_offer(fr, k, rng.normal(size=A_IN) + shift), k)
+
+
+def _snr(core, values):
+    core.on_snr(encode("snr", t=time.time(), snr_db=[float(v) for v in values]))
+
+
+def _train_and_finish(core):
+    new, hist = core.train()
+    v = core.make_rollout(new, hist)
+    core.finish(v, time.time())  # (the acknowledgements and the commit: tests/test_emulator_attacks.py)
+    return v, new
+
+
+def test_the_adaptation_service_runs_channel_domain_and_larger_cr_rounds_by_itself(tmp_path):
+    """Initial round; a held fade of link 2 -> a KD-only channel round at the new SNRs; a domain
+    drift during a round waits, then restarts the collection (old offers refused) and runs full
+    DASEIN; a fade below the CR policy's threshold rolls out a larger a_out; all persisted."""
+    from edge_emulator.adapter.core import AdapterCore
+    from edge_emulator.cache import FeatureSet
+    from edge_emulator.emulator.common import FrameClock
+    from edge_emulator.transport import WireError, decode
+
+    system = make_system()
+    src = FeatureSet(torch.randn(20, K, A_IN), torch.arange(20) % C, "src", system.cfg.classes)
+    clock = FrameClock(fps=10.0, t0=time.time() - 100.0)
+    drift = DriftConfig(snr_hold_s=0.0, snr_calib=3, snr_settle=2, domain_hold_s=0.0)
+    kw = dict(key=KEY, rejects=RejectCounter(), adapt_after=6, clock=clock, drift=drift,
+              cr_policy=CrPolicy(boost_cr=0.5), adapt_kw={"epochs": 1, "finetune_epochs": 1, "batch_size": 4})
+    core = AdapterCore(system, src, tmp_path / "state", **kw)
+    rng = np.random.default_rng(0)
+    now_frame = clock.frame_at(time.time())
+    try:
+        _collect(core, range(now_frame - 20, now_frame - 14), rng)
+        for _ in range(3):
+            _snr(core, [5, 5, 5, 5])
+        assert core.ready() and core.poll_rounds() is None  # nothing live yet: no drift rounds
+        core.start_training()
+        v1, _ = _train_and_finish(core)
+        r1 = core.st["rounds"][0]
+        assert (v1, r1["trigger"], r1["outcome"], r1["version"]) == (1, "initial", "committed", 1)
+        assert r1["inputs"]["snr_db"] == [5.0] * 4 and r1["inputs"]["n_target"] == 6 and r1["ended_at"] >= r1["started_at"]
+        # link 2 fades; the detector calibrates on the live level first
+        for _ in range(3):
+            _snr(core, [5, 5, 5, 5])
+        assert core.poll_rounds() is None and core.state == "committed"
+        for _ in range(2):
+            _snr(core, [5, -15, 5, 5])
+        r2 = core.poll_rounds()
+        assert r2["trigger"] == "channel" and r2["inputs"]["snr_db"] == [5.0, -15.0, 5.0, 5.0]
+        assert r2["inputs"]["step"] == "kd" and core.state == "training"
+        # a domain drift while the channel round is open: queued, not started beside it
+        bad = _health(conf=0.4, ent=1.5, kept=0.2, mmd=1.0, version=1.0)
+        core.on_health(bad)
+        assert core.poll_rounds() is None and core.sched.pending["trigger"] == "domain"
+        new, hist = core.train()
+        assert hist["implementation"].endswith("(KD only)")
+        assert new.cfg.snr_db == [5.0, -15.0, 5.0, 5.0] and new.cfg.a_out == system.cfg.a_out
+        v2 = core.make_rollout(new, hist)
+        core.finish(v2, time.time())
+        assert core.st["rounds"][1]["outcome"] == "committed" and core.st["rounds"][1]["version"] == 2
+        # the queued domain round starts now: the collection restarts
+        r3 = core.poll_rounds()
+        assert r3["trigger"] == "domain" and core.state == "collecting" and core.store.num_complete == 0
+        with pytest.raises(WireError) as e:  # an offer of a frame before the drift
+            core.on_offer(_offer(now_frame - 10, 0, rng.normal(size=A_IN)), 0)
+        assert e.value.reason == "stale_offer"
+        assert not core.ready()
+        _collect(core, range(r3_from := core.st["collect_from"], r3_from + 6), rng, shift=1.0)
+        assert core.ready()
+        core.start_training()
+        v3, _ = _train_and_finish(core)
+        r3 = core.st["rounds"][2]
+        assert (r3["trigger"], r3["version"], r3["inputs"]["n_target"], r3["inputs"]["step"]) == ("domain", 3, 6, "dasein")
+        # a fade below -16 dB: the CR policy's larger CR, a new a_out in the signed bundles
+        for _ in range(3):
+            _snr(core, [5, -15, 5, 5])
+        for _ in range(2):
+            _snr(core, [5, -19, 5, 5])
+        r4 = core.poll_rounds()
+        assert r4["inputs"]["cr"] == 0.5 and r4["inputs"]["step"] == "dasein"
+        assert r4["inputs"]["symbols_per_frame"] == K * 16
+        v4, new4 = _train_and_finish(core)
+        assert new4.cfg.a_out == 16 and core.st["rollouts"][v4]["a_out"] == 16
+        header = json.loads(decode(core.bundles(v4)["server"], "weights")["header"])
+        assert header["meta"]["a_out"] == 16
+        assert [r["trigger"] for r in core.st["rounds"]] == ["initial", "channel", "domain", "channel"]
+    finally:
+        core.close()
+    again = AdapterCore(system, src, tmp_path / "state", **kw)  # a restart keeps the rounds and the teacher
+    try:
+        assert [r["number"] for r in again.st["rounds"]] == [1, 2, 3, 4] and again.live_cr() == 0.5
+        assert again.teacher is not system and again.teacher.cfg.a_out == 16
+    finally:
+        again.close()
+
+
+def test_a_failed_drift_round_is_tried_again_a_bounded_number_of_times(tmp_path):
+    from edge_emulator.adapter.core import ROUND_ATTEMPTS, AdapterCore
+    from edge_emulator.cache import FeatureSet
+
+    system = make_system()
+    src = FeatureSet(torch.randn(8, K, A_IN), torch.arange(8) % C, "src", system.cfg.classes)
+    core = AdapterCore(system, src, tmp_path / "state", key=KEY, rejects=RejectCounter(), adapt_after=3,
+                       drift=DriftConfig())
+    try:
+        core.st["version"] = 1  # a version is live (how it got there: the test above)
+        core.set_state("committed")
+        assert core.sched.request(Trigger.CHANNEL, 1.0, "link 2", [5, -15, 5, 5]) == "ready"
+        attempts = []
+        while (r := core.poll_rounds()) is not None:
+            attempts.append(r["attempt"])
+            assert core.state == "training" and r["inputs"]["snr_db"] == [5.0, -15.0, 5.0, 5.0]
+            core.fail_training("boom")
+            assert core.state == "failed" and core.st["rounds"][-1]["outcome"] == "failed"
+        assert attempts == list(range(1, ROUND_ATTEMPTS + 1)) and core.sched.pending is None
+    finally:
+        core.close()

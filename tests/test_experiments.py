@@ -70,6 +70,22 @@ def test_table_writes_outputs_and_resumes(builtin_small, tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
 
 
+def test_table_in_worker_processes_matches_one_process(builtin_small, tmp_path):
+    """--jobs 2 trains the units in two spawned workers (costliest first) and stores the same numbers."""
+    base = ["experiment", "table", "--data", str(builtin_small), "--seeds", "1", "--channels", "analog",
+            "--tasks", "render->webcam,webcam->render", "--columns", "test-d,dann", *COMMON]
+    values = {}
+    for jobs in (1, 2):
+        out = tmp_path / f"jobs{jobs}"
+        r = runner.invoke(app, [*base, "--out", str(out), "--jobs", str(jobs)], catch_exceptions=False)
+        assert r.exit_code == 0, r.output
+        summary = json.loads((out / "table.json").read_text())
+        assert summary["jobs"] == jobs and summary["units_trained_this_run"] == 4
+        values[jobs] = [(row["task"], c, row[c]["values"]) for row in summary["channels"]["analog"]["rows"]
+                        for c in ("test-d", "dann")]
+    assert values[1] == values[2]
+
+
 def test_snr_sweep_on_a_slice(builtin_small, tmp_path):
     out = tmp_path / "snr"
     r = runner.invoke(app, ["experiment", "snr-sweep", "--data", str(builtin_small), "--out", str(out),

@@ -87,6 +87,7 @@ MIN_MARGIN_S = 0.1  # never less (scheduling jitter of the parties' processes)
 PROPAGATION_SAFETY = 4.0  # x the measured transport p90
 SNR_RANGE_DB = (-20.0, 40.0)  # an SNR estimate is clamped into this range
 SNR_HISTORY = 15  # the step-2 SNR is the median of the last estimates per device (one spike is ignored)
+ROUND_ATTEMPTS = 3  # a drift round that failed (training or rollout) is asked for again, this many tries in all
 
 
 def _party_file(party: str) -> str:
@@ -476,6 +477,7 @@ class AdapterCore:
             r = self.sched.open(trig, now, req["reason"], {"n_target": None, "step": "dasein"})
             self.set_state("collecting", collect_for=Trigger.DOMAIN.value, error=None,
                            collect_from=win.now_frame(now) if win is not None else 0)
+        r["attempt"] = int(req.get("attempt", 1))
         log.info("round %d (%s) opened: %s", r["number"], r["trigger"], r["reason"])
         return r
 
@@ -506,11 +508,17 @@ class AdapterCore:
         now = time.time() if now is None else now
         r = self.sched.close(outcome, now, **fields)
         self.st["collect_for"] = None
+        if r is not None and outcome == "failed" and r["trigger"] != Trigger.INITIAL.value \
+                and r.get("attempt", 1) < ROUND_ATTEMPTS and self.sched.pending is None:
+            # the drift is still there (the detectors start again from the level the links are at now)
+            self.sched.pending = {"trigger": r["trigger"], "t": now, "reason": f"retry of round {r['number']}",
+                                  "snr_db": (r.get("inputs") or {}).get("snr_db"), "attempt": r.get("attempt", 1) + 1}
         with self._lock:
             self.channel.reset()
             self.domain.reset()
         if r is not None:
-            if self.sched.drop_superseded((r.get("inputs") or {}).get("snr_db"), self.drift.snr_threshold_db):
+            if outcome == "committed" and self.sched.drop_superseded((r.get("inputs") or {}).get("snr_db"),
+                                                                      self.drift.snr_threshold_db):
                 log.info("pending channel round dropped: round %d trained at those SNRs", r["number"])
             log.info("round %d (%s) %s, version %s", r["number"], r["trigger"], outcome, r.get("version"))
         self.save()
@@ -619,7 +627,9 @@ class AdapterCore:
         r = self.sched.open_round
         self.st["rollouts"][v] = {"sha256": sha, "rollout_id": rollout_id, "trained_at": time.time(), "switch_frame": None,
                                   "cr": float(new.cfg.cr), "a_out": int(new.cfg.a_out),
-                                  "round": r["number"] if r else None,
+                                  "round": r["number"] if r else None, "trigger": r["trigger"] if r else None,
+                                  "kind": (r.get("inputs") or {}).get("step") if r else None,
+                                  "symbols_per_frame": symbols_per_frame(new.cfg, new.cfg.a_out),
                                   "history": {k: hist[k] for k in ("seconds", "implementation", "snr_target",
                                                                    "snr_target_source", "n_target") if k in hist}}
         self.sched.update(version=v, trained_at=time.time(),

@@ -136,6 +136,8 @@ def device(
     ids: Optional[str] = typer.Option(None, "--ids", help="With --replay: the device ids this process hosts, e.g. 0-63 or 0,2,5-7"),
     data: Optional[str] = typer.Option(None, "--data", help=DATA_HELP),
     domain: Optional[str] = typer.Option(None, "--domain", help="Target domain to replay (default: one that is not the source)"),
+    domains: Optional[str] = typer.Option(None, "--domains", help="Also hold these domains' scenes, comma-separated (a scenario's link plan switches the stream between them)"),
+    link_plan: bool = typer.Option(False, "--link-plan", help="Follow the signed link plan `up --scenario` publishes: each link's SNR and the stream's domain, per frame"),
     fps: float = typer.Option(4.0, "--fps", help="Frames per second"),
     t0: float = typer.Option(0.0, "--t0", help="Unix time of frame 0 (all devices must agree)"),
     link_snr: LinkSnrOpt = None,
@@ -159,7 +161,9 @@ def device(
                              max_per_class=max_per_class, builtin_per_class=builtin_per_class, fps=fps, t0=t0,
                              snr=link_snr, offer_every=offer_every, seed=seed, parent_pid=proc.parent_pid,
                              stats=peer.stats, wait_peers=wait_peers, duration=duration,
-                             insecure_dev_key=peer.insecure_dev_key, state_file=state_file))
+                             insecure_dev_key=peer.insecure_dev_key, state_file=state_file,
+                             domains=[d.strip() for d in domains.split(",") if d.strip()] if domains else None,
+                             link_plan=link_plan))
 
 
 @app.command()
@@ -287,9 +291,21 @@ def print_report(r: dict) -> None:
         console.print(line, highlight=False)
 
 
+SCENARIO_HELP = ("Run a timeline: a scenario file (TOML) or a shipped name (drift, fade, outage); its [run] table "
+                 "sets the options not given here (docs/usage.md#scenarios)")
+
+
+def _explicit(ctx: typer.Context, names) -> set[str]:
+    """The options of ``names`` given on the command line (not left at their defaults)."""
+    from click.core import ParameterSource
+
+    return {n for n in names if ctx.get_parameter_source(n) not in (ParameterSource.DEFAULT, None)}
+
+
 @app.command()
 @friendly
 def up(
+    ctx: typer.Context,
     devices: KOpt = 4,
     data: DataOpt = None,
     source: Optional[str] = typer.Option(None, "--source", help="Labeled source domain (when training a model first)"),
@@ -320,12 +336,13 @@ def up(
     dashboard_port: DashboardPortOpt = DEFAULT_DASHBOARD_PORT,
     replay: bool = typer.Option(False, "--replay", help="Replayed devices: cached backbone features, many device ids per process (for large K)"),
     replay_procs: Optional[int] = typer.Option(None, "--replay-procs", help="With --replay: processes hosting the K devices (default: one per 32)"),
+    scenario: Optional[str] = typer.Option(None, "--scenario", help=SCENARIO_HELP),
     seed: int = typer.Option(0, "--seed"),
     verbose: VerboseOpt = False,
 ) -> None:
     """Start router, server, adaptation service and K devices; stream, adapt, redeploy live; report.
     Without --checkpoint it first trains a source model as `edge-emu train` would."""
-    from ..emulator.up import UpOptions, check_options, run_up
+    from ..emulator.up import SCENARIO_FIELDS, UpOptions, check_options, run_up, scenario_options
 
     setup_logging(verbose)
     opts = UpOptions(devices=devices, data=data, source=source, target=target, checkpoint=checkpoint, fps=fps,
@@ -334,7 +351,8 @@ def up(
                      source_epochs=source_epochs, snr_source=snr_source, max_per_class=max_per_class,
                      builtin_per_class=builtin_per_class, adapt_epochs=adapt_epochs, finetune_epochs=finetune_epochs,
                      deadline_ms=deadline_ms, port=port, system=system, live=live, seed=seed, verbose=verbose,
-                     replay=replay, replay_procs=replay_procs)
+                     replay=replay, replay_procs=replay_procs, scenario=scenario)
+    opts = scenario_options(opts, _explicit(ctx, SCENARIO_FIELDS))
     check_options(opts)  # before the dashboard and any training
     say = lambda s: console.print(s, highlight=False)  # noqa: E731
     try:

@@ -79,6 +79,7 @@ def table(
     epsilon: EpsilonOpt = None,
     eval_draws: EvalDrawsOpt = None,
     report_only: bool = typer.Option(False, "--report-only", help="Train nothing: summarise the stored results"),
+    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Units trained side by side in worker processes (one torch thread each; on a CPU, one per core)"),
     verbose: VerboseOpt = False,
 ) -> None:
     """All transfer tasks at CR 0.1, 5 dB: Test-d, DANN, DASEIN-S1 (paper, dsan, auto), DASEIN [, SC-DA]; mean ± std."""
@@ -96,7 +97,7 @@ def table(
               columns=[m.strip() for m in columns.split(",")] if columns else None, grid=grid, validator=validator,
               scda_tasks=[scda_tasks] if scda_tasks else None, cr=cr, snr=snr_source, bits=bits,
               backbone=feat.backbone, weights=weights, cache_dir=feat.cache_dir, max_per_class=feat.max_per_class,
-              device=feat.compute, report_only=report_only, overrides=ov)
+              device=feat.compute, report_only=report_only, overrides=ov, jobs=jobs)
     console.print((out / "table.md").read_text())
 
 

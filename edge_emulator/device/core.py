@@ -93,6 +93,12 @@ class DeviceCore:
         self.last_frame: int | None = None
         self.stages = StageTimes(DEVICE_STAGES)  # where a frame's time goes on this device
 
+    def set_snr(self, snr_db: float) -> None:
+        """This device's link SNR (dB) from the next frame on: a scenario's fade (device/plan.py)."""
+        self.snr_db = float(snr_db)
+        if hasattr(self.link, "set_snr"):  # a link block that holds its SNR (else it is passed per call)
+            self.link.set_snr([self.snr_db])
+
     def _load(self, version: int, state: dict) -> None:
         w = state["compressor.linear.weight"]
         if tuple(w.shape) != tuple(self.compressor.linear.weight.shape):  # another CR: a new compressor's shape

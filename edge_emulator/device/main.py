@@ -18,6 +18,10 @@ Two frame sources, one loop:
   cache (extracted once), then the same compressor and link per device (:class:`FeatureSource`).
   The keys, envelopes, statuses and tokens are those of real devices, so the server and the
   adaptation service cannot tell them apart; one process emulates many cameras.
+
+A scenario (``up --scenario``, :mod:`.plan`): with ``--link-plan`` the process follows the signed
+link plan ``up`` publishes, per frame: each hosted link's SNR, and the stream's domain among those
+it holds (``--domain`` and ``--domains``, :class:`DomainSwitch`).
 """
 
 from __future__ import annotations
@@ -65,6 +69,8 @@ class DeviceOptions:
     poll_s: float = 2.0  # ask the adapter's queryable for the latest commit this often
     replay: bool = False  # cached backbone features instead of the camera (see FeatureSource)
     ids: list[int] | None = None  # the device ids this process hosts (default: [index])
+    domains: list[str] | None = None  # more domains to hold: a scenario switches the stream between them
+    link_plan: bool = False  # follow the scenario's link plan (SNR per link, the stream's domain)
 
 
 def default_target(folder, source: str | None) -> str:
@@ -140,6 +146,27 @@ class FeatureSource:
         return core.process_features(frame, self.x[i, core.k], int(self.y[i]), t_capture)
 
 
+class DomainSwitch:
+    """The frame source of each held domain; frames come from the one live (:meth:`set_domain`)."""
+
+    def __init__(self, sources: dict, domain: str) -> None:
+        self.sources, self.domain = dict(sources), domain
+        self.backbone = self.sources[domain].backbone
+
+    def set_domain(self, domain: str) -> bool:
+        """Switch to ``domain`` (held: checked when the plan arrived); True when it changed."""
+        changed = domain != self.domain
+        self.domain = domain
+        return changed
+
+    def envelopes(self, core, frame: int, t_capture: float):
+        return self.sources[self.domain].envelopes(core, frame, t_capture)
+
+
+def held_domains(domain: str, more: list[str] | None) -> list[str]:
+    return [domain] + [d for d in (more or []) if d != domain]
+
+
 def feature_source(system, meta: dict, folder, domain: str, o: DeviceOptions) -> FeatureSource:
     """The target stream's cached backbone features (extracted once into the user's cache)."""
     from ..emulator.stream import TargetStream
@@ -209,6 +236,12 @@ class DeviceAgent:
                 "sent_ranges": self.sent.to_list(), "version": self.core.vm.active, "versions": self.core.vm.history,
                 "state": self.state, "stage_ms": self.core.stages.summary()}
 
+    def set_snr(self, snr_db: float) -> None:
+        """This device's link SNR from the next frame on (a status tells the change at once)."""
+        if abs(snr_db - self.core.snr_db) > 1e-6:
+            self.core.set_snr(snr_db)
+            self.rt.request_status()
+
     def set_state(self, state: str) -> None:
         self.state = state
         self.rt.publish_status(force=True)
@@ -260,17 +293,25 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
         raise ConfigError(f"the stream's classes {folder.classes} differ from the checkpoint's {system.cfg.classes}")
     domain = o.domain or default_target(folder, meta.get("source"))
     snrs = [None] * len(ids) if o.snr is None else parse_snr(o.snr, len(ids))
-    if o.replay:
-        source = feature_source(system, meta, folder, domain, o)
-    else:
-        source = ViewSource(TargetStream(folder, domain, max_per_class=o.max_per_class, seed=o.seed,
-                                         num_views=K, image_size=system.cfg.image_size, view_size=system.cfg.view_size))
+    sources = {}
+    for d in held_domains(domain, o.domains):
+        if o.replay:
+            sources[d] = feature_source(system, meta, folder, d, o)
+        else:
+            sources[d] = ViewSource(TargetStream(folder, d, max_per_class=o.max_per_class, seed=o.seed, num_views=K,
+                                                 image_size=system.cfg.image_size, view_size=system.cfg.view_size))
+    source = DomainSwitch(sources, domain)
     session = host.open(ZenohConfig(connect=o.connect), status=False)
     agents: list[DeviceAgent] = []
     try:
         for k, snr in zip(ids, snrs):
             agents.append(DeviceAgent(session, ks, system, k, key, o, domain, len(ids) > 1, source.backbone, snr))
-        stream_frames(session, ks, host, agents, source, o, K)
+        plan = None
+        if o.link_plan:
+            from .plan import PlanFollower
+
+            plan = PlanFollower(key, o.system, domains=list(sources))
+        stream_frames(session, ks, host, agents, source, o, K, plan)
     finally:
         for a in agents:
             a.close()
@@ -279,8 +320,9 @@ def run_device(o: DeviceOptions) -> dict[str, Any]:
 
 
 def stream_frames(session, ks: KeySpace, host: ProcessRuntime, agents: list[DeviceAgent], source,
-                  o: DeviceOptions, K: int) -> None:
-    """Wait for the peers, then send every agent's view of each frame at the shared clock.
+                  o: DeviceOptions, K: int, plan=None) -> None:
+    """Wait for the peers, then send every agent's view of each frame at the shared clock (each
+    frame at the SNR and from the domain of the scenario's link plan, when following one).
 
     The process-wide subscriptions (adapter status, liveliness) count their refusals in the
     first hosted device's status, so a camera process reports every refusal it made."""
@@ -295,6 +337,12 @@ def stream_frames(session, ks: KeySpace, host: ProcessRuntime, agents: list[Devi
                 a.poller.poke()  # the adapter is (back) on a version this device does not run: ask now
 
     sub = session.declare_subscriber(ks.adapter_status(), safe_callback(on_adapter, rejects, name="adapter_status"))
+    subs = [sub]
+    if plan is not None:  # subscribe, then ask: a plan published in between is not missed
+        subs.append(session.declare_subscriber(ks.link_plan(), safe_callback(lambda s: plan.on_message(s.payload),
+                                                                             rejects, name="link_plan")))
+        fetch(session, ks.link_plan(), lambda p, k: safe_callback(lambda: plan.on_message(p), rejects,
+                                                                   name="fetch link_plan")())
     alive = AliveTracker(session, ks, rejects)
     try:
         for a in agents:
@@ -325,9 +373,24 @@ def stream_frames(session, ks: KeySpace, host: ProcessRuntime, agents: list[Devi
                     a.counters["skipped"] += jump - nxt
                 nxt = jump
             offers = adapter_state["state"] in (None, "idle", "collecting")
+            if plan is not None:
+                follow(plan.at(clock.time_of(nxt)), agents, source)
             for a in agents:
                 a.send(source, nxt, offers)
             nxt += 1
     finally:
         alive.undeclare()
-        sub.undeclare()
+        for s in subs:
+            s.undeclare()
+
+
+def follow(now: tuple[list[float], str] | None, agents: list[DeviceAgent], source) -> None:
+    """Apply the link plan's state of this frame: each agent's link SNR, the stream's domain."""
+    if now is None:
+        return
+    snr, domain = now
+    if source.set_domain(domain):
+        log.info("stream switched to domain %s", domain)
+    for a in agents:
+        a.domain = domain
+        a.set_snr(snr[a.k])

@@ -42,7 +42,7 @@ class Monitor:
         self.evicted = 0
         self.rejects = rejects if rejects is not None else RejectCounter()
         self._lock = threading.Lock()
-        # frame -> (version, pred, label, complete, latency_ms, transport_ms, mismatched, t_recv)
+        # frame -> (version, pred, label, complete, latency_ms, transport_ms, mismatched, t_recv, missing)
         self.preds: dict[int, tuple] = {}
         self.duplicates = 0
         self.recent: deque[int] = deque(maxlen=max(window, 400))
@@ -68,7 +68,7 @@ class Monitor:
         m = decode(sample.payload, "prediction")
         now = time.time()
         rec = (m["version"], m["pred"], m.get("label"), m["complete"], m["latency_ms"], m.get("transport_ms"),
-               bool(m.get("mismatched")), now)
+               bool(m.get("mismatched")), now, tuple(m.get("missing") or ()))
         with self._lock:
             if m["frame"] in self.preds:
                 self.duplicates += 1
@@ -118,6 +118,11 @@ class Monitor:
         with self._lock:
             return set(self.preds)
 
+    def records(self) -> list[tuple]:
+        """Every prediction kept, by frame: (frame, version, pred, label, complete, missing views)."""
+        with self._lock:
+            return [(f, r[0], r[1], r[2], r[3], r[8]) for f, r in sorted(self.preds.items())]
+
     def n_predictions(self) -> int:
         with self._lock:
             return len(self.preds)
@@ -151,7 +156,7 @@ class Monitor:
             dup = self.duplicates
             t_first, t_last = self.t_first, self.t_last
         versions: dict[int, dict[str, Any]] = {}
-        for f, (v, pred, label, complete, lat, tr, mism, _) in items:
+        for f, (v, pred, label, complete, lat, tr, mism, *_) in items:
             d = versions.setdefault(v, {"version": v, "frames": 0, "labeled": 0, "correct": 0, "complete": 0,
                                         "correct_complete": 0, "first_frame": f, "last_frame": f})
             d["frames"] += 1

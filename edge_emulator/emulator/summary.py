@@ -15,6 +15,10 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f} %"
 
 
+def _pct0(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.0f}%"
+
+
 def adaptation_gain_points(r: dict[str, Any]) -> float | None:
     """Live accuracy of the last version minus version 0's, in percentage points (None: no redeploy)."""
     if r.get("accuracy_before") is None or r.get("accuracy_after") is None:
@@ -81,7 +85,36 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
         elif ro.get("unconfirmed"):
             lines.append(f"WARNING: version {ro['version']} was committed but never confirmed by "
                          f"{', '.join(ro['unconfirmed'])}: they switch when the commit reaches them.")
+    if r.get("scenario"):
+        lines += scenario_lines(r["scenario"])
     if r.get("wall_seconds") is not None:
         m, s = divmod(int(round(r["wall_seconds"])), 60)
         lines.append(f"Whole run: {m} min {s:02d} s (source training included). Report: {r.get('report_path')}")
+    if (r.get("scenario") or {}).get("png"):
+        lines.append(f"Timeline plot: {r['scenario']['png']}")
+    return lines
+
+
+def scenario_lines(sc: dict[str, Any]) -> list[str]:
+    """The scenario's timeline in a few lines: events, rounds, accuracy per window, outages."""
+    lines = [f"Scenario {sc['name']}: " + "; ".join(f"{e['t']:.0f} s {e['text']}" for e in sc.get("events", []))
+             + (f" (not reached: {', '.join(sc['not_fired'])})" if sc.get("not_fired") else "")]
+    for r in sc.get("rounds", []):
+        when = "never live" if r.get("t_switch") is None else f"live at {r['t_switch']:.0f} s"
+        why = f", trigger {r['trigger']}" if r.get("trigger") else ""
+        lines.append(f"  round: version {r['version']} {when}{why}" + (" (FAILED)" if r.get("failed") else ""))
+    w = sc.get("windows") or []
+    if w:
+        lines.append(f"  accuracy per {sc['window_s']:g} s window from t (version live): " + " ".join(
+            f"{x['t0']:.0f}s:{_pct0(x['accuracy'])}(v{'-' if x['version'] is None else x['version']})" for x in w))
+    for e in sc.get("event_effects", []):
+        sw = (f"; version {e['switch_version']} live {e['seconds_to_switch']:.0f} s later: "
+              f"{_pct(e.get('accuracy_after_switch'))}") if e.get("switch_version") is not None else "; no new version after it"
+        lines.append(f"  {e['text']} at {e['at']:.0f} s: {_pct(e['accuracy_before'])} before, "
+                     f"{_pct(e['accuracy_until_switch'])} until the next round{sw}")
+    for o in sc.get("device_outages", []):
+        lines.append(f"  device {o['device']} down at {o['down_at']:.0f} s: its views stopped at "
+                     f"{o['views_stopped_at'] if o['views_stopped_at'] is not None else '-'} s, back at "
+                     f"{o['views_back_at'] if o['views_back_at'] is not None else '-'} s "
+                     f"({o['frames_without_it']} frames decoded without it)")
     return lines

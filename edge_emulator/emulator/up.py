@@ -9,6 +9,12 @@
 4. after ``duration`` seconds (or ``after_redeploy`` seconds after the redeploy) the devices
    stop, the server finishes the last frames, everything stops, and the report is written.
 
+With a scenario (``--scenario``, :mod:`.scenario`) its ``[run]`` table sets the options not given
+explicitly; once streaming starts ``up`` publishes the scenario's signed link plan (each link's SNR
+and the stream's domain over time, followed per frame by every device), fires the device failures
+at their times (:mod:`.timeline`), samples the run every second, and the report adds accuracy per
+time window, the rounds, each event's effect and a PNG of the timeline (:mod:`.scenario_report`).
+
 Ctrl-C / SIGTERM stop every child (SIGTERM to its group, then SIGKILL), none is left behind.
 """
 
@@ -29,6 +35,7 @@ from ..transport import KeySpace, ZenohConfig, free_port, open_session
 from .common import FrameRanges, write_json_atomic
 from .stages import merge as merge_stages
 from .procs import Child, child_env, write_key_file, wait_port
+from .scenario_run import ScenarioRun
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +84,8 @@ class UpOptions:
     # replayed devices (edge-emu device --replay): cached backbone features, many ids per process
     replay: bool = False
     replay_procs: int | None = None  # processes that host the K devices (None: one per 32 devices)
+    # a scenario (emulator/scenario.py): a file, a shipped name, or a loaded Scenario (scenario_options)
+    scenario: Any = None
 
 
 def demo_options(out: Path, duration: float = 150.0, **overrides) -> UpOptions:
@@ -115,16 +124,88 @@ def _train_source(o: UpOptions, out: Path, say, snr_source: list[float]) -> Path
 
 
 def _device_groups(K: int, o: UpOptions) -> list[list[int]]:
-    """The device ids of each device process: one each (cameras), or contiguous ranges (replay)."""
+    """The device ids of each device process: one each (cameras), or contiguous ranges (replay);
+    a device a scenario kills runs in a process of its own (its failure takes no other down)."""
     if not o.replay:
         return [[k] for k in range(K)]
+    solo = sorted(_failing_devices(o))
+    rest = [k for k in range(K) if k not in solo]
     n = o.replay_procs or max(1, -(-K // 32))
-    n = max(1, min(n, K))
-    return [list(range(K))[i * K // n:(i + 1) * K // n] for i in range(n)]
+    n = max(1, min(n, len(rest))) if rest else 0
+    groups = [rest[i * len(rest) // n:(i + 1) * len(rest) // n] for i in range(n)]
+    return sorted([g for g in groups if g] + [[k] for k in solo])
+
+
+def _ids_text(ids: list[int]) -> str:
+    """``[0, 1, 3, 5, 6, 7]`` -> ``0-1,3,5-7`` (device --ids)."""
+    out, i = [], 0
+    while i < len(ids):
+        j = i
+        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
+            j += 1
+        out.append(f"{ids[i]}-{ids[j]}" if j > i else str(ids[i]))
+        i = j + 1
+    return ",".join(out)
+
+
+def _failing_devices(o: UpOptions) -> set[int]:
+    from .scenario import DeviceDown, Scenario
+
+    if not isinstance(o.scenario, Scenario):
+        return set()
+    return {e.device - 1 for e in o.scenario.events if isinstance(e, DeviceDown)}
+
+
+#: UpOptions fields a scenario's [run] table sets (when not given explicitly)
+SCENARIO_FIELDS = {"devices": "devices", "source": "source", "target": "target", "duration": "duration",
+                   "link_snr": "link_snr", "fps": "fps"}
+
+
+def scenario_options(o: UpOptions, explicit: set[str] | None = None) -> UpOptions:
+    """``o`` with its scenario loaded (a file or a shipped name), its domains translated for the
+    run's data (:meth:`~.scenario.Scenario.for_domains`) and its ``[run]`` values set where the
+    user gave none (``explicit``: the options given; default: those that differ from UpOptions')."""
+    from dataclasses import fields, replace
+
+    from ..config import ConfigError
+    from .scenario import Scenario, load
+
+    if o.scenario is None:
+        return o
+    if o.after_redeploy is not None:
+        raise ConfigError("--after-redeploy and --scenario exclude each other (the scenario sets the duration)")
+    scn = o.scenario if isinstance(o.scenario, Scenario) else load(o.scenario)
+    scn = scn.for_domains(_data_domains(o))
+    if explicit is None:
+        defaults = {f.name: f.default for f in fields(UpOptions) if not callable(f.default_factory)}
+        explicit = {n for n in SCENARIO_FIELDS if getattr(o, n) != defaults.get(n)}
+    kw = {}
+    for name, attr in SCENARIO_FIELDS.items():
+        v = getattr(scn.run, attr)
+        if name not in explicit and v is not None:
+            kw[name] = f"{v:g}" if name == "link_snr" and isinstance(v, (int, float)) else \
+                ",".join(f"{x:g}" for x in v) if name == "link_snr" and isinstance(v, list) else v
+    out = replace(o, scenario=scn, **kw)
+    if out.devices != scn.run.devices:
+        raise ConfigError(f"--devices {out.devices}: scenario {scn.name} is written for {scn.run.devices} devices")
+    if out.target != scn.run.target:
+        raise ConfigError(f"--target {out.target}: scenario {scn.name} starts on {scn.run.target} (its run.target)")
+    return out
+
+
+def _data_domains(o: UpOptions) -> list[str]:
+    from ..checkpoint import read_config
+    from ..pipeline import open_dataset
+
+    data = o.data
+    if data is None and o.checkpoint:
+        data = read_config(Path(o.checkpoint)).get("data")
+    return list(open_dataset(data, per_class=o.builtin_per_class).domains)
 
 
 def _replay_cache(ckpt: Path, o: UpOptions, max_per_class: int | None) -> None:
-    """The target stream's backbone features in the user's cache, before the replay processes start."""
+    """The target stream's backbone features (of every domain a scenario shows) in the user's
+    cache, before the replay processes start."""
     from ..checkpoint import load_checkpoint
     from ..device.main import default_target
     from ..pipeline import Extractor, domain_features, open_dataset
@@ -133,7 +214,11 @@ def _replay_cache(ckpt: Path, o: UpOptions, max_per_class: int | None) -> None:
     folder = open_dataset(o.data if o.data is not None else meta.get("data"), per_class=o.builtin_per_class)
     domain = o.target or default_target(folder, meta.get("source"))
     ex = Extractor(system.extractor, system.cfg.backbone, system.cfg.weights, meta.get("weights_identity", ""))
-    domain_features(folder, [domain], ex, system.cfg, max_per_class=max_per_class)
+    domain_features(folder, _scenario_domains(o, domain), ex, system.cfg, max_per_class=max_per_class)
+
+
+def _scenario_domains(o: UpOptions, domain: str) -> list[str]:
+    return [domain] + [d for d in (o.scenario.domains() if o.scenario is not None else []) if d != domain]
 
 
 def check_options(o: UpOptions) -> dict[str, list[float] | None]:
@@ -210,7 +295,9 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
     from ..config import ConfigError
     from .monitor import Monitor
 
+    o = scenario_options(o)  # a scenario's file read and its [run] values set (once: idempotent)
     snrs = check_options(o)
+    scn = o.scenario
     out = Path(o.out)
     out.mkdir(parents=True, exist_ok=True)
     logs, stats_dir, state_dir = out / "logs", out / "stats", out / "adapter-state"
@@ -245,7 +332,8 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
         port = o.port or free_port()
         ep = f"tcp/127.0.0.1:{port}"
         # a fresh signing key, in a 0600 file (never in the children's environment)
-        env = child_env(key_file=write_key_file(out / "key", os.urandom(32)))
+        key = os.urandom(32)
+        env = child_env(key_file=write_key_file(out / "key", key))
         ks = KeySpace(o.system)
         common = ["--connect", ep, "--system", o.system] + (["-v"] if o.verbose else [])
         t0 = float(int(time.time()))
@@ -255,6 +343,8 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
             c = Child(name, args, logs / f"{name}.log", env).start()
             children.append(c)
             return c
+
+        dev_args: dict[str, list[str]] = {}
 
         router = spawn("router", ["router", "--listen", ep, "--system", o.system])
         if not wait_port("127.0.0.1", port, 30, router.alive):
@@ -277,7 +367,7 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
             _replay_cache(ckpt, o, mpc)  # extracted once here, not by every replay process
         for ids in _device_groups(K, o):
             a, b = ids[0], ids[-1]
-            who = ["--index", str(a)] if not o.replay else ["--replay", "--ids", f"{a}-{b}"]
+            who = ["--index", str(a)] if not o.replay else ["--replay", "--ids", _ids_text(ids)]
             name = "{k}" if o.replay else str(a)
             args = ["device", "--checkpoint", str(ckpt), *who, "--fps", str(o.fps), "--t0", str(t0),
                     "--link-snr", ",".join(f"{link_snr[k]:g}" for k in ids), "--offer-every", str(o.offer_every),
@@ -285,11 +375,16 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
                     "--state-file", str(party_dir / f"device-{name}.json"), *data_args, *common]
             if o.target:
                 args += ["--domain", o.target]
+            if scn is not None:  # every domain the scenario shows, and its link plan
+                more = [d for d in scn.domains() if d != o.target]
+                args += (["--domains", ",".join(more)] if more else []) + ["--link-plan"]
             if mpc:
                 args += ["--max-per-class", str(mpc)]
             if o.data is None:
                 args += ["--builtin-per-class", str(o.builtin_per_class)]
-            spawn(f"device-{a}" if a == b else f"device-{a}-{b}", args + list(o.extra_device_args))
+            dname = f"device-{a}" if a == b else f"device-{a}-{b}"
+            dev_args[dname] = args + list(o.extra_device_args)
+            spawn(dname, dev_args[dname])
 
         say(f"started router ({ep}), server, adapter and {K} devices; waiting for them to come up ...")
         t_wait = time.monotonic()
@@ -308,6 +403,12 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
 
         live = o.live if o.live is not None else os.isatty(1)
         t_stream = time.time()
+        run_scn = None
+        if scn is not None:
+            run_scn = ScenarioRun(scn, link_snr, session, ks, key, o.system, monitor, children, spawn, dev_args,
+                                  stats_dir)
+            run_scn.start(t_stream)
+            say(f"scenario {scn.name}: {len(scn.events)} events over {o.duration:g} s; link plan published")
         redeployed_at = None
         crashed: dict[str, int] = {}
         last_line = 0.0
@@ -331,8 +432,11 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
                     redeployed_at = time.time()
                     if live_ctx is None:
                         say(f"redeployed: version {a['version']} live on every party")
+                if run_scn is not None:
+                    for f in run_scn.step():
+                        say(f"[{f.t:5.0f} s] scenario: {f.text}" + (f" ({f.detail})" if f.detail else ""))
                 for c in children:
-                    if not c.alive() and c.name not in crashed:
+                    if not c.alive() and c.name not in crashed and not (run_scn and run_scn.expected_down(c)):
                         crashed[c.name] = c.returncode()
                         say(f"warning: {c.name} exited with status {c.returncode()}:\n{c.tail(5)}")
                 if elapsed >= o.duration:
@@ -362,6 +466,10 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
                 if c.name == name:
                     c.stop(15)
         report = _report(o, ckpt, meta, monitor, stats_dir, K, link_snr, t_start, t_stream, t_stream_end, crashed)
+        if run_scn is not None:
+            run_scn.close()
+            report["scenario"] = run_scn.report(report, _read(stats_dir / "adapter.json"), float(t0), o.fps,
+                                                t_stream_end)
         for c in children:
             if c.name == "router":
                 c.stop(10)
@@ -386,6 +494,14 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
     if report is None:
         raise KeyboardInterrupt
     path = Path(o.report) if o.report else out / "report.json"
+    if report.get("scenario") is not None:
+        from .scenario_report import plot_timeline
+
+        sc = report["scenario"]
+        png = path.with_name(path.stem + "-timeline.png")
+        sc["png"] = str(plot_timeline(png, sc["windows"], sc["samples"], sc["events"], sc["rounds"],
+                                      title=f"scenario {sc['name']}: {report.get('source_domain')} source, "
+                                            f"{report['devices']} devices", set_db=sc.get("snr_set_db")))
     write_json_atomic(path, report)
     report["report_path"] = str(path)
     return report
@@ -403,10 +519,16 @@ def _read(p: Path) -> dict:
         return {}
 
 
+def _device_stats(stats_dir: Path, k: int) -> list[dict]:
+    """Device k's stats: its live incarnation's, then those a scenario restarted (``.inc<n>``)."""
+    return [_read(stats_dir / f"device-{k}.json")] + [_read(p) for p in sorted(stats_dir.glob(f"device-{k}.inc*.json"))]
+
+
 def _sent_union(stats_dir: Path, K: int) -> FrameRanges:
     u = FrameRanges()
     for k in range(K):
-        u = u.union(FrameRanges(_read(stats_dir / f"device-{k}.json").get("sent_ranges", [])))
+        for st in _device_stats(stats_dir, k):
+            u = u.union(FrameRanges(st.get("sent_ranges", [])))
     return u
 
 
@@ -440,7 +562,7 @@ def _report(o: UpOptions, ckpt: Path, meta: dict, monitor, stats_dir: Path, K: i
         "devices": K,
         "replay": o.replay,
         "device_processes": len(_device_groups(K, o)),
-        "frames_sent": {str(k): dev[k].get("frames_sent", 0) for k in range(K)},
+        "frames_sent": {str(k): sum(st.get("frames_sent", 0) for st in _device_stats(stats_dir, k)) for k in range(K)},
         "frames_decoded": summ["frames_decoded"],
         "frames_incomplete": summ["frames_incomplete"],
         "frames_lost": len(lost),

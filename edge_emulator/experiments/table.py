@@ -24,6 +24,7 @@ a rerun skips it (resumable).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -90,14 +91,127 @@ def _rows(result, src_fs, tgt_fs) -> list[dict]:
     return rows
 
 
+@dataclass(frozen=True)
+class UnitPlan:
+    """What every unit of one table run shares (picklable: a worker process gets a copy)."""
+
+    data: str | None
+    out: Path
+    seeds: int
+    cr: float
+    snr: float
+    bits: int
+    backbone: str
+    weights: str
+    cache_dir: Path | None
+    max_per_class: int | None
+    grid: str
+    validator: str
+    plot_task: str
+    device: str
+    overrides: dict
+
+
+def _cost(ch: str, src: str, tgt: str, unit: str, sizes: dict[str, int], classes: list[str], seeds: int,
+          grid: str) -> float:
+    """Model-steps x batch of a unit (its arithmetic, up to a constant): the order of a parallel run."""
+    if unit == "sc-da":
+        return float("inf")  # minutes of GAN training: start it first
+    job = _job(unit, system_config(classes, backbone="mobilenet_v2", weights="none", cr=0.1, channel=ch, bits=2,
+                                   snr_db=5.0), seeds, "cpu", grid, "im", {})
+    n_s = int(sizes[src] * (1 - job.cfg.val_fraction))
+    steps = job.cfg.epochs * max(1, (n_s if job.cfg.steps_per_epoch == "source" else max(n_s, sizes[tgt]))
+                                 // job.cfg.batch_size)
+    models = seeds * max(1, int(np.prod([len(v) for v in job.grid.values()]))) if job.grid else seeds
+    return float(steps * models * job.cfg.batch_size)
+
+
+def _train_unit(plan: UnitPlan, env: dict, ch: str, src: str, tgt: str, unit: str) -> tuple[str, str]:
+    """Train one unit, store its record (and the plot task's models); returns (key, log line)."""
+    store, out = ResultStore(plan.out), plan.out
+    key = f"{ch}/{src}->{tgt}/{unit}"
+    sys_cfg = system_config(env["classes"], backbone=plan.backbone, weights=plan.weights, cr=plan.cr, channel=ch,
+                            bits=plan.bits, snr_db=plan.snr)
+    job = _job(unit, sys_cfg, plan.seeds, plan.device, plan.grid, plan.validator, plan.overrides)
+    ctx = {"folder": env["folder"], "source_domain": src, "target_domain": tgt, "max_per_class": plan.max_per_class,
+           "cache_dir": plan.cache_dir, "extractor": env["extractor"], "out": out / "scda" / f"{ch}-{src}-{tgt}"}
+    sets = env["sets"]
+    t0 = time.perf_counter()
+    result = run_job(job, sets[src], sets[tgt], context=ctx)
+    rows = _rows(result, sets[src], sets[tgt])
+    secs = time.perf_counter() - t0
+    store.put(key, {"channel": ch, "source": src, "target": tgt, "unit": unit, "seeds": plan.seeds,
+                    "seconds": secs, "settings": job.cfg.to_dict() | {"grid": job.grid, "select": job.select},
+                    "candidates": rows})
+    if (src, tgt) == tuple(plan.plot_task.split("->")) and unit in ("paper", "auto"):
+        for c in result.candidates:
+            if c.seed == job.cfg.seed and (unit == "paper" and not c.params.get("lambda_uda")):
+                store.save_model(f"{ch}/{src}->{tgt}/test-d", c.system)
+            if c.seed == job.cfg.seed and unit == "auto" and c.chosen:
+                store.save_model(f"{ch}/{src}->{tgt}/dasein-s1-auto", c.teacher or c.system)
+    cols = [c for c in COLUMNS if UNIT_OF[c] == unit]
+    return key, f"{key}: {len(rows)} models in {secs:.0f} s; " + ", ".join(
+        f"{col} {100 * np.mean(v):.1f}" for col in cols for v in [column_values(rows, col, job)] if v)
+
+
+_WORKER_ENV: dict = {}
+
+
+def _worker_init(plan: UnitPlan, domains: list[str]) -> None:
+    """A worker process: one torch thread, the domains' features from the (warm) cache."""
+    import os
+
+    os.environ["EDGE_EMU_THREADS"] = "1"
+    from ..pipeline import configure_torch
+
+    configure_torch()
+    folder, sets, _ = load_domains(plan.data, domains, backbone=plan.backbone, weights=plan.weights,
+                                   cache_dir=plan.cache_dir, max_per_class=plan.max_per_class, device=plan.device,
+                                   show_progress=False)
+    _WORKER_ENV.update(folder=folder, sets=sets, classes=list(folder.classes),
+                       extractor=getattr(load_domains, "last_extractor", None))
+
+
+def _worker_unit(plan: UnitPlan, ch: str, src: str, tgt: str, unit: str) -> tuple[str, str]:
+    return _train_unit(plan, _WORKER_ENV, ch, src, tgt, unit)
+
+
+def _run_units(plan: UnitPlan, env: dict, todo: list[tuple], jobs: int, needed: list[str], bar) -> None:
+    """Train the units ``todo`` here (``jobs`` 1) or in ``jobs`` worker processes, costliest first."""
+    done = 0
+    if jobs <= 1:
+        for item in todo:
+            key, line = _train_unit(plan, env, *item)
+            log_line(plan.out, line)
+            done += 1
+            bar(done, info=key)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    sizes = {d: len(fs) for d, fs in env["sets"].items()}
+    todo = sorted(todo, key=lambda it: -_cost(*it, sizes, env["classes"], plan.seeds, plan.grid))
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                             initargs=(plan, needed)) as pool:
+        futures = {pool.submit(_worker_unit, plan, *item): item for item in todo}
+        for fut in as_completed(futures):
+            key, line = fut.result()
+            log_line(plan.out, line)
+            done += 1
+            bar(done, info=key)
+
+
 def run_table(*, data: str | None, out: Path, seeds: int = 3, tasks: Sequence[str] | None = None,
               channels: Sequence[str] = ("analog", "digital"), columns: Sequence[str] | None = None,
               cr: float = 0.1, snr: float = 5.0, bits: int = 2, backbone: str = "mobilenet_v2",
               weights: str = "imagenet", cache_dir: Path | None = None, max_per_class: int | None = None,
               grid: str = TABLE_GRID, validator: str = "im", scda_tasks: Sequence[str] | None = None,
               plot_task: str = "photo->art_painting", device: str = "cpu", show_progress: bool | None = None,
-              report_only: bool = False, overrides: dict | None = None) -> dict:
-    """Run (or, with ``report_only``, only summarise) the table; returns the summary written to table.json."""
+              report_only: bool = False, overrides: dict | None = None, jobs: int = 1) -> dict:
+    """Run (or, with ``report_only``, only summarise) the table; returns the summary written to table.json.
+
+    ``jobs``: worker processes training units side by side (one torch thread each; on a CPU, one
+    per core). Each unit is stored when it ends, so a stopped run resumes where it stopped."""
     from ..pipeline import configure_torch, open_dataset
 
     configure_torch()
@@ -112,6 +226,8 @@ def run_table(*, data: str | None, out: Path, seeds: int = 3, tasks: Sequence[st
             raise ConfigError(f"unknown channel {ch!r}; choose analog or digital")
     if seeds < 1:
         raise ConfigError("--seeds must be >= 1")
+    if jobs < 1:
+        raise ConfigError("--jobs must be >= 1")
     overrides = dict(overrides or {})
     parse_grid(grid)
     domains = list(open_dataset(data).domains)
@@ -120,46 +236,29 @@ def run_table(*, data: str | None, out: Path, seeds: int = 3, tasks: Sequence[st
     needed = sorted({d for st in task_list for d in st}, key=domains.index)
     folder, sets, weights_id = load_domains(data, needed, backbone=backbone, weights=weights, cache_dir=cache_dir,
                                             max_per_class=max_per_class, device=device, show_progress=show_progress)
-    extractor = getattr(load_domains, "last_extractor", None)
-    classes = list(folder.classes)
+    env = {"folder": folder, "sets": sets, "classes": list(folder.classes),
+           "extractor": getattr(load_domains, "last_extractor", None)}
+    classes = env["classes"]
     units = [u for u in ("auto", "dann", "paper", "sc-da") if u in {UNIT_OF[c] for c in columns}]
     plan = [(ch, s, t, u) for ch in channels for u in units for (s, t) in task_list  # the paper's method first
             if u != "sc-da" or (s, t) in scda_list]
+    todo = [] if report_only else [it for it in plan if (store.get(f"{it[0]}/{it[1]}->{it[2]}/{it[3]}") or {})
+                                   .get("seeds", 0) < seeds]
+    shared = UnitPlan(data=data, out=out, seeds=seeds, cr=cr, snr=snr, bits=bits, backbone=backbone, weights=weights,
+                      cache_dir=cache_dir, max_per_class=max_per_class, grid=grid, validator=validator,
+                      plot_task=plot_task, device=device, overrides=overrides)
     t_start = time.perf_counter()
-    with progress_bar("table", len(plan), show_progress) as bar:
-        for i, (ch, src, tgt, unit) in enumerate(plan):
-            key = f"{ch}/{src}->{tgt}/{unit}"
-            rec = store.get(key)
-            if not report_only and (rec is None or rec.get("seeds", 0) < seeds):
-                sys_cfg = system_config(classes, backbone=backbone, weights=weights, cr=cr, channel=ch, bits=bits,
-                                        snr_db=snr)
-                job = _job(unit, sys_cfg, seeds, device, grid, validator, overrides)
-                ctx = {"folder": folder, "source_domain": src, "target_domain": tgt, "max_per_class": max_per_class,
-                       "cache_dir": cache_dir, "extractor": extractor, "out": out / "scda" / f"{ch}-{src}-{tgt}"}
-                t0 = time.perf_counter()
-                result = run_job(job, sets[src], sets[tgt], context=ctx)
-                rows = _rows(result, sets[src], sets[tgt])
-                secs = time.perf_counter() - t0
-                store.put(key, {"channel": ch, "source": src, "target": tgt, "unit": unit, "seeds": seeds,
-                                "seconds": secs, "settings": job.cfg.to_dict() | {"grid": job.grid,
-                                                                                 "select": job.select},
-                                "candidates": rows})
-                if (src, tgt) == tuple(plot_task.split("->")) and unit in ("paper", "auto"):
-                    for c in result.candidates:
-                        if c.seed == job.cfg.seed and (unit == "paper" and not c.params.get("lambda_uda")):
-                            store.save_model(f"{ch}/{src}->{tgt}/test-d", c.system)
-                        if c.seed == job.cfg.seed and unit == "auto" and c.chosen:
-                            store.save_model(f"{ch}/{src}->{tgt}/dasein-s1-auto", c.teacher or c.system)
-                log_line(out, f"{key}: {len(rows)} models in {secs:.0f} s; " + ", ".join(
-                    f"{col} {100 * np.mean(v):.1f}" for col in columns if UNIT_OF[col] == unit
-                    for v in [column_values(rows, col, job)] if v))
-            bar(i + 1, info=key)
+    if todo:
+        log_line(out, f"{len(todo)} of {len(plan)} units to train, {min(jobs, len(todo))} at a time")
+    with progress_bar("table", len(todo), show_progress) as bar:
+        _run_units(shared, env, todo, jobs, needed, bar)
     summary = summarize_table(out, classes=classes, channels=channels, tasks=task_list, columns=columns, sets=sets,
                               plot_task=plot_task, snr=snr,
                               settings={"cr": cr, "snr_db": snr, "bits": bits, "seeds": seeds, "backbone": backbone,
                                         "weights": weights_id, "data": str(folder.root), "grid": grid,
                                         "validator": validator, "overrides": overrides})
     summary["wall_seconds_this_run"] = time.perf_counter() - t_start
+    summary["units_trained_this_run"], summary["jobs"] = len(todo), jobs
     write_json(out / "table.json", summary)
     return summary
 

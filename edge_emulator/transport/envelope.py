@@ -70,6 +70,7 @@ MAX_PAYLOAD_BYTES: dict[str, int] = {
     "snr": 16 << 10,
     "commit": 64 << 10,
     "adapter_status": 16 << 10,
+    "link_plan": 16 << 10,
     "status": 64 << 10,
     "weights": 64 << 20,  # one compressor or the decoder, float32 (see VersionManager for the exact cap)
 }
@@ -332,6 +333,16 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "system": Opt(str),
         "base": Opt(str),
         "rollout": Opt(str),
+    },
+    # up --scenario -> devices: the SNR schedule and domain timeline on the scenario's clock
+    # (emulator.scenario.LinkPlan; signed: emulator.scenario.plan_signature)
+    "link_plan": {
+        "origin": float,  # unix time of the scenario's t = 0
+        "schedule": str,  # channels.schedule.SnrSchedule text, linear in dB ('' : no change)
+        "base_db": ListOf(float),
+        "domain_times": ListOf(float),
+        "domain_names": ListOf(str),
+        "sig": Opt(bytes),
     },
     # adapter -> anyone: progress
     "adapter_status": {

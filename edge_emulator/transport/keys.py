@@ -16,6 +16,7 @@ key expression                              publisher  envelope kind   meaning
 ``edge/<sys>/alive/<role>/<id>``            anyone     (token)         liveliness token of a process
 ``edge/<sys>/adapter/status``               adapter    adapter_status  adaptation progress / state
 ``edge/<sys>/status/<role>/<id>``            that party status          its state, versions, counters (acks)
+``edge/<sys>/emulator/plan``                ``up``     link_plan       a scenario's signed SNR / domain timeline
 ==========================================  =========  ==============  =====================================
 
 ``<k>`` is the device index (0..K-1), ``<version>`` a non-negative integer, ``<role>`` one of
@@ -161,6 +162,10 @@ class KeySpace:
     def rollout_all(self) -> str:
         """Everything under ``rollout/`` (the adapter's queryable: bundles and the latest commit)."""
         return f"{self.prefix}/rollout/**"
+
+    # emulator -> devices: a scenario's link plan (edge-emu up --scenario; queryable for late joiners)
+    def link_plan(self) -> str:
+        return f"{self.prefix}/emulator/plan"
 
     # status messages: every process on its own key (who may publish there is the ACL's business)
     def status(self, role: str, id: object) -> str:

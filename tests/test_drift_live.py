@@ -1,0 +1,120 @@
+"""Continuous adaptation over real Zenoh on 127.0.0.1 (real processes, no mock of the transport).
+
+Router, edge server, adaptation service (drift detection on, its default) and 4 replayed devices
+following a signed link plan. After the initial round is live, the plan fades link 2 from the
+source SNR to -15 dB. Without any operator action the adapter notices the channel drift, runs a
+channel round (KD only, at the estimated SNRs), signs and rolls it out; the server decodes the
+new version, and no frame is decoded across versions (``mismatched`` stays 0).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from edge_emulator.emulator.procs import Child, child_env, wait_port
+from edge_emulator.transport import KeySpace, ZenohConfig, encode, free_port, open_session
+
+pytestmark = pytest.mark.slow
+
+SOURCE_SNR = 20.0
+FADED = -15.0
+K = 4
+
+
+def wait_for(pred, timeout: float, step: float = 0.2) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return bool(pred())
+
+
+@pytest.fixture(scope="module")
+def ckpt(builtin_small, tmp_path_factory) -> Path:
+    from edge_emulator.config import TrainConfig
+    from edge_emulator.training.run import run_train
+
+    out = tmp_path_factory.mktemp("drift") / "source"
+    run_train(data=str(builtin_small), source="render", out=out, backbone="resnet18", weights="none",
+              snr_db=[SOURCE_SNR] * K, train_cfg=TrainConfig(epochs=10, seed=0), show_progress=False)
+    return out
+
+
+def test_a_link_fade_triggers_a_channel_round_rolled_out_by_itself(ckpt, builtin_small, tmp_path):
+    from edge_emulator.emulator.monitor import Monitor
+    from edge_emulator.emulator.scenario import plan_signature
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    key = os.urandom(32)
+    env = child_env(key.hex())
+    ks = KeySpace("drift")
+    common = ["--connect", ep, "--system", ks.system]
+    fps, t0 = 4.0, float(int(time.time()))
+    data = str(builtin_small)
+    procs: dict[str, Child] = {}
+
+    def start(name: str, args: list[str]) -> None:
+        procs[name] = Child(name, args, tmp_path / "logs" / f"{name}.log", env).start()
+
+    def tails() -> str:
+        return "\n".join(f"--- {n}\n{c.tail(25)}" for n, c in procs.items())
+
+    session = monitor = None
+    try:
+        start("router", ["router", "--listen", ep, "--system", ks.system])
+        assert wait_port("127.0.0.1", port, 30, procs["router"].alive), tails()
+        session = open_session(ZenohConfig(connect=[ep]))
+        monitor = Monitor(session, ks, K)
+        start("server", ["server", "--checkpoint", str(ckpt), "--deadline-ms", "700", "--snr-window", "16",
+                         "--stats", str(tmp_path / "server.json"), *common])
+        start("adapter", ["adapter", "--checkpoint", str(ckpt), "--state-dir", str(tmp_path / "adapter-state"),
+                          "--adapt-after", "12", "--adapt-epochs", "2", "--finetune-epochs", "3", "--data", data,
+                          "--drift-hold", "3", "--drift-domain-hold", "60", "--no-cr-policy",
+                          "--stats", str(tmp_path / "adapter.json"), *common])
+        start("devices", ["device", "--checkpoint", str(ckpt), "--replay", "--ids", f"0-{K - 1}", "--fps", str(fps),
+                          "--t0", str(t0), "--link-snr", f"{SOURCE_SNR:g}", "--data", data, "--domain", "render",
+                          "--link-plan", "--stats", str(tmp_path / "device.json"), *common])
+
+        def adapter_info() -> dict:
+            return (monitor.status_of("adapter", "0") or {}).get("info") or {}
+
+        def rounds() -> list[dict]:
+            return adapter_info().get("rounds") or []
+
+        # the initial round, then the channel detector's reference on the live version
+        assert wait_for(lambda: any(r["outcome"] == "committed" for r in rounds()), 400), tails()
+        assert wait_for(lambda: (adapter_info().get("drift") or {}).get("channel", {}).get("ref_db", [None])[1]
+                        is not None, 120), (adapter_info(), tails())
+        assert [r["trigger"] for r in rounds()] == ["initial"]
+        # the link plan fades link 2 (signed with the deployment's key, as `up --scenario` does)
+        origin = time.time()
+        msg = {"origin": origin, "schedule": f"2:0s={SOURCE_SNR:g},2s={FADED:g}", "base_db": [SOURCE_SNR] * K,
+               "domain_times": [0.0], "domain_names": ["render"]}
+        session.put(ks.link_plan(), encode("link_plan", **msg, sig=plan_signature(key, msg, ks.system)))
+
+        def channel_round() -> dict | None:
+            return next((r for r in rounds() if r["trigger"] == "channel" and r["outcome"] == "committed"), None)
+
+        assert wait_for(lambda: channel_round() is not None, 300), (rounds(), tails())
+        r = channel_round()
+        assert r["inputs"]["step"] == "kd" and r["version"] >= 2
+        assert abs(r["inputs"]["snr_db"][1] - FADED) < 3.0 and abs(r["inputs"]["snr_db"][0] - SOURCE_SNR) < 3.0
+        assert r["started_at"] > origin
+        # the server runs the round's version, and never decoded a frame across versions
+        assert wait_for(lambda: (monitor.status_of("server", "0") or {}).get("version") == r["version"], 60), tails()
+        srv = monitor.status_of("server", "0")
+        assert srv["counters"]["mismatched"] == 0 and srv["counters"]["decoded"] > 0
+        assert all(p.alive() for p in procs.values()), tails()
+    finally:
+        if monitor is not None:
+            monitor.close()
+        if session is not None:
+            session.close()
+        for c in reversed(list(procs.values())):
+            c.stop()
