@@ -309,10 +309,9 @@ def test_windows_rounds_effects_and_outages():
     assert [x["version"] for x in w] == [0, 0, 1, 1] and [x["frames"] for x in w] == [40] * 4
     assert [x["domain"] for x in w] == ["a", "a", "b", "b"]
     assert w[2]["missing"] == {"2": 20} and w[2]["complete"] == 20
-    rn = SR.rounds([{"version": 0}, {"version": 1, "switch_frame": 80, "adaptation": {"snr_target": [0.0]}}],
-                   {1: {"trigger": "channel_drift"}}, t_of)
-    assert rn == [{"version": 1, "switch_frame": 80, "t_switch": 20.0, "trigger": "channel_drift", "kind": None,
-                   "snr_target": [0.0], "failed": None}]
+    rn = SR.rounds([{"version": 0}, {"version": 1, "switch_frame": 80, "adaptation": {"snr_target": [0.0]}}], {}, t_of)
+    assert [(r["version"], r["switch_frame"], r["t_switch"], r["snr_target"], r["trigger"]) for r in rn] == \
+        [(1, 80, 20.0, [0.0], None)]  # an adaptation service without round records: one per version
     fired = [{"at": 10.0, "t": 10.0, "kind": "snr", "text": "link 2 to -15 dB", "detail": {}},
              {"at": 25.0, "t": 25.0, "kind": "device_down", "text": "device 3 down", "detail": {"process": "device-2"}},
              {"at": 30.0, "t": 30.0, "kind": "device_up", "text": "device 3 up", "detail": {"process": "device-2"}}]
@@ -343,12 +342,15 @@ def test_summary_lines_tell_the_scenario():
 
     sc = {"name": "drift", "window_s": 10.0, "not_fired": [],
           "events": [{"t": 10.2, "text": "link 2 to -15 dB"}],
-          "rounds": [{"version": 1, "t_switch": 20.0, "trigger": "channel_drift", "failed": None}],
+          "rounds": [{"number": 2, "version": 1, "t_switch": 20.0, "t_start": 12.0, "trigger": "channel", "step": "kd",
+                      "snr_target": [5.0, -15.0], "failed": None, "outcome": "committed", "accuracy_before": 0.25,
+                      "accuracy_after": 0.75}],
           "windows": [{"t0": 0.0, "accuracy": 0.5, "version": 0}, {"t0": 10.0, "accuracy": None, "version": None}],
           "event_effects": [], "device_outages": []}
     lines = scenario_lines(sc)
     assert lines[0].startswith("Scenario drift: 10 s link 2 to -15 dB")
-    assert "version 1 live at 20 s, trigger channel_drift" in lines[1]
+    assert lines[1] == ("  round 2 (channel, step kd, target SNR 5 -15 dB): opened at 12 s, version 1 live at 20 s: "
+                        "25.0 % before, 75.0 % after")
     assert "0s:50%(v0) 10s:-(v-)" in lines[2]
 
 
@@ -359,3 +361,71 @@ def test_set_curves_are_the_plans_breakpoints(tmp_path):
     assert c[1] == [[0.0, 5.0], [10.0, 5.0], [14.0, -15.0], [60.0, -15.0]]
     for t, v in c[1]:
         assert plan.snr_at(t)[1] == pytest.approx(v)
+
+
+def test_rounds_from_the_adapters_records():
+    """The adaptation service's round records (trigger, inputs, outcome): times in scenario seconds,
+    the switch from the version's switch frame, the accuracy around each."""
+    recs = _records()
+    t_of = SR.frame_time(t0=1000.0, fps=4.0, origin=1000.0)
+    adapter_rounds = [
+        {"number": 1, "trigger": "initial", "reason": "first samples in", "started_at": 1002.0, "ended_at": 1008.0,
+         "outcome": "committed", "version": 1, "inputs": {"snr_db": [5.0, 5.0], "step": "dasein", "cr": 0.1,
+                                                          "symbols_per_frame": 512, "n_target": 8}},
+        {"number": 2, "trigger": "channel", "reason": "link 2 moved", "started_at": 1012.0, "training_at": 1012.0,
+         "ended_at": None, "outcome": "running", "version": None, "inputs": {"snr_db": [5.0, -15.0], "step": "kd"}},
+    ]
+    rollouts = {1: {"switch_frame": 80, "cr": 0.1}}
+    rn = SR.rounds([{"version": 0}, {"version": 1, "switch_frame": 80}], rollouts, t_of, adapter_rounds, 1000.0)
+    assert [(r["number"], r["trigger"], r["t_start"], r["t_switch"], r["step"], r["outcome"]) for r in rn] == \
+        [(1, "initial", 2.0, 20.0, "dasein", "committed"), (2, "channel", 12.0, None, "kd", "running")]
+    assert rn[0]["symbols_per_frame"] == 512 and rn[1]["snr_target"] == [5.0, -15.0]
+    SR.round_accuracy(rn, recs, t_of, 10.0, 40.0)
+    assert (rn[0]["accuracy_before"], rn[0]["accuracy_after"]) == (1.0, 1.0)  # [-8, 2) and [20, 30)
+    assert rn[1]["accuracy_before"] == pytest.approx(0.8) and "accuracy_after" not in rn[1]  # [2, 12): 8 s of 10 right
+
+
+# --------------------------------------------------------------------------- up's options
+def test_scenario_sets_ups_options_unless_given(tmp_path):
+    from edge_emulator.emulator.up import UpOptions, scenario_for_data, scenario_options
+
+    o = scenario_options(UpOptions(scenario="drift"))
+    assert (o.devices, o.target, o.source, o.duration, o.link_snr) == (4, "art_painting", "photo", 510.0, "5")
+    o = scenario_options(UpOptions(scenario="drift", duration=30.0, link_snr="8"))
+    assert (o.duration, o.link_snr) == (30.0, "8")
+    o = scenario_options(UpOptions(scenario="drift", duration=120.0), explicit={"duration"})  # given, = the default
+    assert o.duration == 120.0 and scenario_options(o) is o  # resolved once
+    data = tmp_path / "data"  # a dataset with the built-in domains: the [builtin] table applies
+    for d in ("clutter", "render", "webcam"):
+        (data / d / "circle").mkdir(parents=True)
+        (data / d / "circle" / "a.png").write_bytes(b"")
+    o = scenario_for_data(scenario_options(UpOptions(scenario="drift", data=str(data))))
+    assert (o.target, o.source, o.scenario.domains()) == ("clutter", "render", ["clutter", "webcam"])
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--scenario", "nope"], "unknown scenario 'nope'"),
+    (["--scenario", "drift", "--devices", "3"], "written for 4 devices"),
+    (["--scenario", "drift", "--target", "sketch"], "starts on art_painting"),
+    (["--scenario", "drift", "--after-redeploy", "5"], "exclude each other"),
+    (["--scenario", "drift", "--adapt-epochs", "0"], "epochs must be >= 1"),
+])
+def test_up_scenario_errors_are_one_line_exit_2(args, message, tmp_path):
+    from typer.testing import CliRunner
+
+    from edge_emulator.cli import app
+
+    r = CliRunner().invoke(app, ["up", *args, "--out", str(tmp_path / "out")])
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert r.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], r.output
+    assert not (tmp_path / "out").exists()
+
+
+def test_up_scenario_bad_file_is_one_line_exit_2(tmp_path):
+    from typer.testing import CliRunner
+
+    from edge_emulator.cli import app
+
+    p = write(tmp_path, GOOD.replace("link = 2", "link = 9"))
+    r = CliRunner().invoke(app, ["up", "--scenario", str(p), "--out", str(tmp_path / "out")])
+    assert r.exit_code == 2 and r.output.strip() == "error: scenario s.toml: events[0].link: 9 is outside 1..4", r.output

@@ -297,9 +297,8 @@ SCENARIO_HELP = ("Run a timeline: a scenario file (TOML) or a shipped name (drif
 
 def _explicit(ctx: typer.Context, names) -> set[str]:
     """The options of ``names`` given on the command line (not left at their defaults)."""
-    from click.core import ParameterSource
-
-    return {n for n in names if ctx.get_parameter_source(n) not in (ParameterSource.DEFAULT, None)}
+    # by name: typer may carry its own click, whose ParameterSource is another class
+    return {n for n in names if getattr(ctx.get_parameter_source(n), "name", "DEFAULT") not in ("DEFAULT", "DEFAULT_MAP")}
 
 
 @app.command()

@@ -56,22 +56,61 @@ def accuracy_between(records: Sequence[Record], t_of, a: float, b: float) -> tup
     return (sum(p == y for p, y in lab) / len(lab) if lab else None), len(lab)
 
 
-def rounds(versions: list[dict], adapter_rollouts: dict, t_of) -> list[dict[str, Any]]:
-    """Every version after 0 with the time it went live (its switch frame) and what the adaptation
-    service says of it (its trigger and kind when the service records them)."""
-    out = []
+def rounds(versions: list[dict], adapter_rollouts: dict, t_of, adapter_rounds: list[dict] | None = None,
+           origin: float = 0.0) -> list[dict[str, Any]]:
+    """The adaptation rounds: each with its trigger (``initial``, ``channel``, ``domain``: the
+    adaptation service's round records, when it keeps them), reason, inputs (target SNRs, step,
+    CR, symbols per frame, samples), outcome, when it opened and its version went live (the switch
+    frame's time), in scenario seconds. Without round records (an adaptation service that makes one
+    round), one entry per version after 0."""
+    sw = {}
     for v in versions:
-        if v["version"] == 0:
-            continue
         r = adapter_rollouts.get(v["version"]) or adapter_rollouts.get(str(v["version"])) or {}
-        sf = v.get("switch_frame") if v.get("switch_frame") is not None else r.get("switch_frame")
-        hist = v.get("adaptation") or r.get("history") or {}
-        out.append({"version": v["version"], "switch_frame": sf,
-                    "t_switch": None if sf is None else round(t_of(int(sf)), 3),
-                    "trigger": r.get("trigger") or hist.get("trigger"),
-                    "kind": r.get("kind") or hist.get("kind") or hist.get("round"),
-                    "snr_target": hist.get("snr_target"), "failed": r.get("failed")})
+        f = v.get("switch_frame") if v.get("switch_frame") is not None else r.get("switch_frame")
+        sw[v["version"]] = None if f is None else int(f)
+    for v, r in adapter_rollouts.items():
+        if int(v) not in sw and r.get("switch_frame") is not None:
+            sw[int(v)] = int(r["switch_frame"])
+    rel = lambda t: None if t is None else round(float(t) - origin, 3)  # noqa: E731
+    out = []
+    if adapter_rounds:
+        for r in adapter_rounds:
+            v, inp = r.get("version"), r.get("inputs") or {}
+            f = sw.get(v) if v is not None else None
+            ro = adapter_rollouts.get(v) or adapter_rollouts.get(str(v)) or {}
+            out.append({"number": r.get("number"), "trigger": r.get("trigger"), "reason": r.get("reason"),
+                        "outcome": r.get("outcome"), "version": v, "t_start": rel(r.get("started_at")),
+                        "t_training": rel(r.get("training_at")), "t_end": rel(r.get("ended_at")),
+                        "switch_frame": f, "t_switch": None if f is None else round(t_of(f), 3),
+                        "step": inp.get("step"), "snr_target": inp.get("snr_db"), "cr": inp.get("cr"),
+                        "symbols_per_frame": inp.get("symbols_per_frame"), "n_target": inp.get("n_target"),
+                        "train_seconds": r.get("train_seconds"), "failed": ro.get("failed") or r.get("error")})
+        return out
+    for v in sorted(k for k in sw if k > 0):
+        r = adapter_rollouts.get(v) or adapter_rollouts.get(str(v)) or {}
+        hist = next((x.get("adaptation") for x in versions if x["version"] == v and x.get("adaptation")), None) \
+            or r.get("history") or {}
+        f = sw[v]
+        out.append({"number": None, "trigger": None, "reason": None, "outcome": "committed" if f is not None else None,
+                    "version": v, "t_start": None, "t_training": None, "t_end": None, "switch_frame": f,
+                    "t_switch": None if f is None else round(t_of(f), 3), "step": None,
+                    "snr_target": hist.get("snr_target"), "cr": r.get("cr"), "symbols_per_frame": None,
+                    "n_target": hist.get("n_target"), "train_seconds": hist.get("seconds"), "failed": r.get("failed")})
     return out
+
+
+def round_accuracy(rnds: list[dict], records: Sequence[Record], t_of, width: float, end: float) -> None:
+    """Per round (in place): the accuracy in the ``width`` seconds before it opened (or before its
+    switch) and in the ``width`` seconds from its switch on (cut at the next switch)."""
+    switches = sorted(r["t_switch"] for r in rnds if r.get("t_switch") is not None)
+    for r in rnds:
+        t0 = r["t_start"] if r.get("t_start") is not None else r.get("t_switch")
+        if t0 is not None:
+            r["accuracy_before"], r["labeled_before"] = accuracy_between(records, t_of, t0 - width, t0)
+        ts = r.get("t_switch")
+        if ts is not None:
+            nxt = next((x for x in switches if x > ts), end)
+            r["accuracy_after"], r["labeled_after"] = accuracy_between(records, t_of, ts, min(ts + width, nxt))
 
 
 def event_effects(fired: list[dict], rnds: list[dict], records: Sequence[Record], t_of, width: float,
@@ -171,6 +210,10 @@ def plot_timeline(path: Path, wins: list[dict], samples: list[dict], fired: list
     for t_down in downs.values():
         if end is not None:
             a1.axvspan(t_down, end, color="tab:red", alpha=0.08)
+    for r in rnds:  # a round from its opening to its version going live
+        if r.get("t_start") is not None:
+            a1.axvspan(r["t_start"], r["t_switch"] if r.get("t_switch") is not None else (r.get("t_end") or r["t_start"]),
+                       color="tab:green", alpha=0.10)
     for ax in (a1, a2):
         for f in fired:
             ax.axvline(f["t"], color="0.4", linestyle=":", linewidth=1)

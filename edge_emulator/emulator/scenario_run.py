@@ -124,7 +124,8 @@ class ScenarioRun:
         W = float(self.scn.run.window)
         wins = sr.windows(recs, t_of, W, end, self.plan.domain_at)
         rollouts = {int(v): x for v, x in (adapter_stats.get("rollouts") or {}).items()}
-        rnds = sr.rounds(r.get("versions") or [], rollouts, t_of)
+        rnds = sr.rounds(r.get("versions") or [], rollouts, t_of, adapter_stats.get("rounds"), self.timeline.origin)
+        sr.round_accuracy(rnds, recs, t_of, W, end)
         fired = [f.to_dict() for f in self.timeline.fired]
         samples = self.sampler.to_list()
         return {

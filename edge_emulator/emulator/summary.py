@@ -87,6 +87,8 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
                          f"{', '.join(ro['unconfirmed'])}: they switch when the commit reaches them.")
     if r.get("scenario"):
         lines += scenario_lines(r["scenario"])
+    elif len(r.get("rounds") or []) > 1:
+        lines += round_lines(r["rounds"])
     if r.get("wall_seconds") is not None:
         m, s = divmod(int(round(r["wall_seconds"])), 60)
         lines.append(f"Whole run: {m} min {s:02d} s (source training included). Report: {r.get('report_path')}")
@@ -95,14 +97,28 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
     return lines
 
 
+def round_lines(rounds: list[dict[str, Any]]) -> list[str]:
+    """One line per adaptation round: trigger, step, target SNRs, when live, accuracy around it."""
+    out = []
+    for r in rounds:
+        when = "never live" if r.get("t_switch") is None else f"live at {r['t_switch']:.0f} s"
+        opened = f"opened at {r['t_start']:.0f} s, " if r.get("t_start") is not None else ""
+        what = ", ".join(x for x in (r.get("trigger"), r.get("step") and f"step {r['step']}",
+                                     r.get("cr") and f"CR {r['cr']:g}") if x)
+        snr = f", target SNR {' '.join(f'{v:g}' for v in r['snr_target'])} dB" if r.get("snr_target") else ""
+        acc = (f": {_pct(r.get('accuracy_before'))} before, {_pct(r.get('accuracy_after'))} after"
+               if "accuracy_before" in r or "accuracy_after" in r else "")
+        bad = f" ({r.get('outcome')})" if r.get("outcome") not in (None, "committed") else ""
+        out.append(f"  round{' ' + str(r['number']) if r.get('number') else ''} ({what or 'adaptation'}{snr}): "
+                   f"{opened}version {r.get('version')} {when}{acc}{bad}" + (" FAILED" if r.get("failed") else ""))
+    return out
+
+
 def scenario_lines(sc: dict[str, Any]) -> list[str]:
     """The scenario's timeline in a few lines: events, rounds, accuracy per window, outages."""
     lines = [f"Scenario {sc['name']}: " + "; ".join(f"{e['t']:.0f} s {e['text']}" for e in sc.get("events", []))
              + (f" (not reached: {', '.join(sc['not_fired'])})" if sc.get("not_fired") else "")]
-    for r in sc.get("rounds", []):
-        when = "never live" if r.get("t_switch") is None else f"live at {r['t_switch']:.0f} s"
-        why = f", trigger {r['trigger']}" if r.get("trigger") else ""
-        lines.append(f"  round: version {r['version']} {when}{why}" + (" (FAILED)" if r.get("failed") else ""))
+    lines += round_lines(sc.get("rounds", []))
     w = sc.get("windows") or []
     if w:
         lines.append(f"  accuracy per {sc['window_s']:g} s window from t (version live): " + " ".join(

@@ -162,20 +162,19 @@ SCENARIO_FIELDS = {"devices": "devices", "source": "source", "target": "target",
 
 
 def scenario_options(o: UpOptions, explicit: set[str] | None = None) -> UpOptions:
-    """``o`` with its scenario loaded (a file or a shipped name), its domains translated for the
-    run's data (:meth:`~.scenario.Scenario.for_domains`) and its ``[run]`` values set where the
-    user gave none (``explicit``: the options given; default: those that differ from UpOptions')."""
+    """``o`` with its scenario loaded (a file or a shipped name) and checked, and its ``[run]``
+    values set where the user gave none (``explicit``: the options given; default: those that
+    differ from UpOptions'). Reads the scenario file only (no data: :func:`scenario_for_data`)."""
     from dataclasses import fields, replace
 
     from ..config import ConfigError
     from .scenario import Scenario, load
 
-    if o.scenario is None:
-        return o
+    if o.scenario is None or isinstance(o.scenario, Scenario):
+        return o  # none, or resolved already
     if o.after_redeploy is not None:
         raise ConfigError("--after-redeploy and --scenario exclude each other (the scenario sets the duration)")
-    scn = o.scenario if isinstance(o.scenario, Scenario) else load(o.scenario)
-    scn = scn.for_domains(_data_domains(o))
+    scn = load(o.scenario)
     if explicit is None:
         defaults = {f.name: f.default for f in fields(UpOptions) if not callable(f.default_factory)}
         explicit = {n for n in SCENARIO_FIELDS if getattr(o, n) != defaults.get(n)}
@@ -191,6 +190,21 @@ def scenario_options(o: UpOptions, explicit: set[str] | None = None) -> UpOption
     if out.target != scn.run.target:
         raise ConfigError(f"--target {out.target}: scenario {scn.name} starts on {scn.run.target} (its run.target)")
     return out
+
+
+def scenario_for_data(o: UpOptions) -> UpOptions:
+    """The scenario's domains translated for the run's data (on the built-in data through its
+    ``[builtin]`` table, :meth:`~.scenario.Scenario.for_domains`), and the stream's target (and
+    the source, unless given otherwise) with them."""
+    from dataclasses import replace
+
+    scn = o.scenario
+    if scn is None:
+        return o
+    t = scn.for_domains(_data_domains(o))
+    if t is scn:
+        return o
+    return replace(o, scenario=t, target=t.run.target, source=t.run.source if o.source == scn.run.source else o.source)
 
 
 def _data_domains(o: UpOptions) -> list[str]:
@@ -295,8 +309,9 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
     from ..config import ConfigError
     from .monitor import Monitor
 
-    o = scenario_options(o)  # a scenario's file read and its [run] values set (once: idempotent)
+    o = scenario_options(o)  # a scenario's file read and its [run] values set (unless resolved already)
     snrs = check_options(o)
+    o = scenario_for_data(o)  # its domains for this data (the built-in data: its [builtin] table)
     scn = o.scenario
     out = Path(o.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -466,6 +481,8 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
                 if c.name == name:
                     c.stop(15)
         report = _report(o, ckpt, meta, monitor, stats_dir, K, link_snr, t_start, t_stream, t_stream_end, crashed)
+        report["rounds"] = _rounds(report, _read(stats_dir / "adapter.json"), monitor, float(t0), o.fps, t_stream,
+                                   t_stream_end)
         if run_scn is not None:
             run_scn.close()
             report["scenario"] = run_scn.report(report, _read(stats_dir / "adapter.json"), float(t0), o.fps,
@@ -505,6 +522,18 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
     write_json_atomic(path, report)
     report["report_path"] = str(path)
     return report
+
+
+def _rounds(r: dict, adapter: dict, monitor, t0: float, fps: float, t_stream: float, t_end: float) -> list[dict]:
+    """Every adaptation round (trigger, inputs, outcome, version, when it opened and went live, in
+    seconds from the start of streaming) with the accuracy in the 30 s before and after it."""
+    from . import scenario_report as sr
+
+    t_of = sr.frame_time(t0, fps, t_stream)
+    rollouts = {int(v): x for v, x in (adapter.get("rollouts") or {}).items()}
+    rnds = sr.rounds(r.get("versions") or [], rollouts, t_of, adapter.get("rounds"), t_stream)
+    sr.round_accuracy(rnds, monitor.records(), t_of, 30.0, t_end - t_stream)
+    return rnds
 
 
 def _iter_frames(r: FrameRanges):
