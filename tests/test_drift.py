@@ -405,3 +405,31 @@ def test_a_failed_drift_round_is_tried_again_a_bounded_number_of_times(tmp_path)
         assert attempts == list(range(1, ROUND_ATTEMPTS + 1)) and core.sched.pending is None
     finally:
         core.close()
+
+
+def test_a_ramped_fade_through_the_servers_estimator_drifts_once_at_the_settled_snr():
+    """The server's estimator (its default window) and the channel detector on a seeded stream of
+    views: link 1 ramps 5 -> -15 dB over 10 s at 4 fps; the detector fires once, after the ramp,
+    at the new level (what the channel round then trains at)."""
+    from edge_emulator.server.core import SnrEstimator
+    from edge_emulator.server.main import ServerOptions
+
+    rng = np.random.default_rng(0)
+    a_out, fps = 205, 4.0
+    est = SnrEstimator(1, ServerOptions(checkpoint=None, connect=[]).snr_window)
+    det = ChannelDetector(1, DriftConfig())
+    fired = []
+    for n in range(int(100 * fps)):
+        t = n / fps
+        snr = 5.0 if t < 40 else max(-15.0, 5.0 - 2.0 * (t - 40))
+        z = rng.normal(size=a_out)
+        z /= np.sqrt((z * z).mean())  # unit power, as the compressor sends
+        y = z + rng.normal(size=a_out) * np.sqrt(10 ** (-snr / 10))
+        est.add(0, float((y * y).mean()))
+        if n % int(fps) == 0 and t >= 2:  # one report a second
+            if det.update([est.estimate(0)], t) is DriftState.DRIFTED:
+                fired.append((t, det.current()[0]))
+                det.reset()
+    assert len(fired) == 1, fired
+    t, snr = fired[0]
+    assert 50.0 <= t <= 60.0 and abs(snr + 15.0) < 0.5, fired

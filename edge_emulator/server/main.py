@@ -52,7 +52,7 @@ class ServerOptions:
     insecure_dev_key: bool = False
     state_file: Path | None = None  # the highest version accepted, persisted (replays refused after a restart)
     poll_s: float = 2.0  # ask the adapter's queryable for the latest commit this often
-    snr_window: int = 32  # views per link in the SNR estimate (32 at 4 fps: 8 s, so a fade is seen within seconds)
+    snr_window: int = 16  # views per link in the SNR estimate (16 at 4 fps: 4 s; a fade is settled within seconds)
     health_window: int = 64  # complete frames in the health window and the version's reference
 
 
