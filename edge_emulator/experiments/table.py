@@ -136,12 +136,12 @@ def _train_unit(plan: UnitPlan, env: dict, ch: str, src: str, tgt: str, unit: st
     ctx = {"folder": env["folder"], "source_domain": src, "target_domain": tgt, "max_per_class": plan.max_per_class,
            "cache_dir": plan.cache_dir, "extractor": env["extractor"], "out": out / "scda" / f"{ch}-{src}-{tgt}"}
     sets = env["sets"]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = run_job(job, sets[src], sets[tgt], context=ctx)
     rows = _rows(result, sets[src], sets[tgt])
     secs = time.perf_counter() - t0
     store.put(key, {"channel": ch, "source": src, "target": tgt, "unit": unit, "seeds": plan.seeds,
-                    "seconds": secs, "settings": job.cfg.to_dict() | {"grid": job.grid, "select": job.select},
+                    "seconds": secs, "cpu_seconds": time.process_time() - c0, "settings": job.cfg.to_dict() | {"grid": job.grid, "select": job.select},
                     "candidates": rows})
     if (src, tgt) == tuple(plan.plot_task.split("->")) and unit in ("paper", "auto"):
         for c in result.candidates:
