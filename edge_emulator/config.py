@@ -21,6 +21,11 @@ DEFAULT_ADAPT_AFTER = 80
 SERVICE_BATCH_SIZE = 16
 #: the SNR (dB) a source model is trained at unless told (`train`, `adapt`, `up`, the experiments)
 DEFAULT_SNR_SOURCE = 5.0
+#: view dropout of the emulator's models (`up`, `adapter`, `demo`; models/view_dropout.py): each
+#: received view is zeroed with probability 1/4 during training, i.e. 1/K for the emulator's K = 4
+#: devices (on average one dead device per sample). Fixed before any measurement, not tuned on any
+#: accuracy; `train` and `adapt` (the paper's tables) default to 0.
+DEFAULT_VIEW_DROPOUT = 0.25
 
 
 class ConfigError(ValueError):
@@ -83,6 +88,7 @@ class SystemConfig:
     csi: str = "perfect"
     pilots: int = 4
     shadowing_db: float = 0.0
+    view_dropout: float = 0.0  # training only: P(a received view is zeroed), models/view_dropout.py
 
     def __post_init__(self) -> None:
         self.validate()
@@ -102,6 +108,9 @@ class SystemConfig:
             raise ConfigError(f"view size {self.view_size} exceeds image size {self.image_size}")
         if self.num_classes < 2:
             raise ConfigError(f"need at least 2 classes, got {self.num_classes}")
+        if not 0.0 <= float(self.view_dropout) < 1.0:
+            raise ConfigError(f"view dropout must be in [0, 1), got {self.view_dropout}")
+        self.view_dropout = float(self.view_dropout)
         self.snr_db = _snr_list(self.snr_db, self.num_devices)
         if self.feature_norm is None:
             self.feature_norm = self.weights == "none"

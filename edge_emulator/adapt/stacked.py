@@ -26,6 +26,7 @@ from ..channels.awgn import snr_db_to_noise_var
 from ..channels.digital import surrogate_link
 from ..models import EdgeInferenceSystem
 from ..models.compressor import normalize_power
+from ..models.view_dropout import ViewDropout
 
 
 class StackedLinear(nn.Module):
@@ -93,6 +94,10 @@ class StackedHeads(nn.Module):
                     s.cfg.hidden) != (cfg.num_devices, cfg.feature_dim, cfg.a_out, cfg.num_classes, cfg.channel,
                                       cfg.hidden):
                 raise ValueError("stacked systems must share one architecture and channel kind")
+        rates = {float(s.cfg.view_dropout) for s in systems}
+        if len(rates) > 1:
+            raise ValueError(f"stacked systems must share one view-dropout rate, got {sorted(rates)}")
+        self.view_dropout = ViewDropout(rates.pop())  # training only: models/view_dropout.py
         self.num_models, self.k, self.a_out = len(systems), cfg.num_devices, cfg.a_out
         self.digital, self.bits, self.r = cfg.channel == "digital", int(cfg.bits), int(cfg.rsin_r)
         self.compress = StackedLinear.from_linears([c.linear for s in systems for c in s.compressors.devices])
@@ -158,6 +163,8 @@ class StackedHeads(nn.Module):
                 prepared: bool = False) -> tuple[Tensor, Tensor]:
         """Device-major features ``h [M, K, n, a_in]`` -> (logits ``[M, n, C]``, received ``z_hat [M, n, K, a_out]``)."""
         z_hat = self.link(self.encode(h, prepared), noise_var, generators)
+        if self.view_dropout.training and self.view_dropout.p > 0:  # model m's draws: generators[m], after its noise
+            z_hat = torch.stack([self.view_dropout(z, g) for z, g in zip(z_hat, generators)])
         return self.decode(z_hat), z_hat
 
 

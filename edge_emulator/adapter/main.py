@@ -35,7 +35,7 @@ from typing import Any
 
 import zenoh
 
-from ..config import DEFAULT_ADAPT_AFTER, SERVICE_BATCH_SIZE
+from ..config import DEFAULT_ADAPT_AFTER, DEFAULT_VIEW_DROPOUT, SERVICE_BATCH_SIZE
 from ..transport import KeySpace, ZenohConfig, device_index, encode, load_key, publish_bundle, safe_callback
 from ..emulator.common import FrameClock, ProcessRuntime, limit_threads
 from ..emulator.net import AliveTracker, block_publisher
@@ -60,6 +60,7 @@ class AdapterOptions:
     finetune_epochs: int | None = None
     batch_size: int = SERVICE_BATCH_SIZE
     seed: int = 0
+    view_dropout: float = DEFAULT_VIEW_DROPOUT  # every round trains with views dropped at this rate
     margin_s: float | None = None  # None: sized from the measured transport latency (AdapterCore.propagation_margin)
     ack_timeout_s: float = 60.0
     fps: float | None = None  # the shared frame clock (with t0); None: adopted from the devices
@@ -122,6 +123,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
     if (o.fps is None) != (o.t0 is None):
         raise ValueError("give both --fps and --t0 (the devices' frame clock), or neither")
     system, meta = load_checkpoint(o.checkpoint, with_extractor=True)
+    system.set_view_dropout(o.view_dropout)  # the rounds' models copy the deployed config
     source = _source_features(system, meta, o.data)
     system.extractor = None
     core = AdapterCore(system, source, o.state_dir, key=key, rejects=rt.rejects, adapt_after=o.adapt_after,

@@ -12,7 +12,8 @@ import typer
 from ._app import app, console, friendly, note, print_table, setup_logging
 from .options import Link
 from .options import (DEFAULT_SNR_SOURCE, Adaptation, BitsOpt, Channel, ChannelOpt, CrOpt, Features, GridOpt, KDOpt,
-                      Method, SelectOpt, SnrSourceOpt, SnrTargetOpt, VerboseOpt, resolve_select, takes)
+                      Method, SelectOpt, SnrSourceOpt, SnrTargetOpt, VerboseOpt, ViewDropoutOpt, resolve_select,
+                      takes)
 
 
 def _load(data, source, target, *, backbone, weights, seed, cr, channel, bits, snr_s, num_devices, finetune,
@@ -83,6 +84,7 @@ def adapt(
     seed: int = typer.Option(0, "--seed", help="First seed"),
     seeds: int = typer.Option(1, "--seeds", help="Number of seeds (mean and std reported)"),
     finetune_backbone: bool = typer.Option(False, "--finetune-backbone", help="Train E_SRE end to end on images (GPU job)"),
+    view_dropout: ViewDropoutOpt = 0.0,
     verbose: VerboseOpt = False,
 ) -> None:
     """Adapt to an unlabeled target domain (default: --snr-target = --snr-source); write a checkpoint and
@@ -106,7 +108,8 @@ def adapt(
     if source == target:
         raise ConfigError(f"source and target are the same domain ({source!r})")
     # every option is checked before any work (the dataset and the features come after)
-    AdaptJob(method, SystemConfig(num_classes=2, feature_dim=1, cr=cr, channel=channel, bits=bits), cfg,
+    AdaptJob(method, SystemConfig(num_classes=2, feature_dim=1, cr=cr, channel=channel, bits=bits,
+                                  view_dropout=view_dropout), cfg,
              seeds=seeds, select=validator, grid=g).validate()
     k = 4
     snr_s = parse_snr(snr_source, k)
@@ -117,6 +120,7 @@ def adapt(
                                           seed=seed, cr=cr, channel=channel, bits=bits, snr_s=snr_s, num_devices=k,
                                           finetune=finetune_backbone, max_per_class=feat.max_per_class,
                                           cache_dir=feat.cache_dir, device=feat.compute, link=link_kw)
+    sys_cfg.view_dropout = view_dropout  # every model the job trains drops views at this rate
     job = AdaptJob(method, sys_cfg, cfg, seeds=seeds, snr_target=snr_t, select=validator, grid=g)
     ctx = {"folder": folder, "source_domain": source, "target_domain": target, "max_per_class": feat.max_per_class,
            "cache_dir": feat.cache_dir, "extractor": ex if not finetune_backbone else None, "out": out}

@@ -1,4 +1,5 @@
-"""`edge-emu experiment table | snr-sweep | cr-sweep | bits-sweep`: the paper's experiments (resumable)."""
+"""`edge-emu experiment table | snr-sweep | cr-sweep | bits-sweep | view-dropout`: the paper's experiments, and
+view dropout's (issue 11) (resumable)."""
 
 from __future__ import annotations
 
@@ -188,3 +189,32 @@ def bits_sweep(
     run_bits_sweep(out=out, task=tasks, bits_list=[int(b) for b in qb], snrs=snrs_v, seeds=seeds,
                    snr_source=snr_source, cr=cr, kd_direction=kd_direction, **kw)
     console.print((out / "bits-sweep.md").read_text())
+
+
+@experiment_app.command("view-dropout")
+@friendly
+@takes(feat=Features, ad=Adaptation)
+def view_dropout(
+    feat: Features,
+    ad: Adaptation,
+    out: Path = typer.Option(Path("runs/view-dropout"), "--out"),
+    seeds: int = typer.Option(3, "--seeds", help="Number of seeds (mean and std reported)"),
+    tasks: str = TaskOpt,
+    rates: str = typer.Option("0,0.25", "--rates", help="View-dropout rates to train with (0: today's decoder)"),
+    max_missing: int = typer.Option(2, "--max-missing", help="Report 0 .. N of the K views missing"),
+    cr: float = typer.Option(0.1, "--cr", help="Compression rate a_out / a_in, in (0, 1]"),
+    snr_source: float = SnrSourceOpt,
+    verbose: VerboseOpt = False,
+) -> None:
+    """Source-only models trained with and without view dropout: accuracy with 0..N of 4 views missing
+    (every set of missing devices averaged), on the held-out source split and the target domain."""
+    from ..experiments.view_dropout import run_view_dropout
+
+    rates_v = _floats(rates, "--rates")
+    kw = _sweep_args(verbose, seeds, feat, ad)
+    epochs, _ = kw.pop("epochs"), kw.pop("finetune_epochs")  # Test-d has one stage: --adapt-epochs is its E
+    if epochs is not None:
+        kw["overrides"]["epochs"] = epochs
+    run_view_dropout(out=out, task=tasks, rates=rates_v, seeds=seeds, cr=cr, snr=snr_source, max_missing=max_missing,
+                     **kw)
+    console.print((out / "view-dropout.md").read_text())

@@ -105,6 +105,7 @@ DEFAULT_WEIGHTS = "auto"
 DEFAULT_SNR_SOURCE = f"{_config.DEFAULT_SNR_SOURCE:g}"
 DEFAULT_SOURCE_EPOCHS = _config.TrainConfig.epochs
 DEFAULT_ADAPT_AFTER = _config.DEFAULT_ADAPT_AFTER
+DEFAULT_VIEW_DROPOUT = _config.DEFAULT_VIEW_DROPOUT
 
 DataOpt = Annotated[Optional[str], typer.Option("--data", help="Dataset folder DIR/<domain>/<class>/<image> (PACS, Office-31, VLCS, Office-Home); default: the built-in dataset")]
 BackboneOpt = Annotated[Backbone, typer.Option("--backbone", help="E_SRE, the frozen feature extractor")]
@@ -118,6 +119,7 @@ CrOpt = Annotated[float, typer.Option("--cr", help="Compression rate a_out / a_i
 ChannelOpt = Annotated[Channel, typer.Option("--channel", help="analog (AWGN) or digital (q_b-bit ADC + QPSK)")]
 BitsOpt = Annotated[int, typer.Option("--bits", "--qb", help="q_b, quantiser bits of the digital link")]
 KOpt = Annotated[int, typer.Option("--devices", help="K, the number of devices (cameras, one view each)")]
+ViewDropoutOpt = Annotated[float, typer.Option("--view-dropout", help="Training zeroes each received view with this probability (at least one kept per sample), as the server zeroes a dead device's view; 0: off. Stored in the checkpoint")]
 SnrSourceOpt = Annotated[str, typer.Option("--snr-source", help="SNR (dB) the source model is trained at: one value, or one per device (comma-separated)")]
 SnrTargetOpt = Annotated[Optional[str], typer.Option("--snr-target", help="Target SNR (dB) adaptation trains for, one or per device")]
 LinkSnrOpt = Annotated[Optional[str], typer.Option("--link-snr", help="SNR (dB) the links run at, one or per device; default: the checkpoint's")]

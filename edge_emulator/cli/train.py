@@ -12,7 +12,7 @@ from ._app import app, console, friendly, note, print_table, setup_logging
 from .options import Link, value
 from .options import (CSI, DEFAULT_SNR_SOURCE, DEFAULT_SOURCE_EPOCHS, BitsOpt, CacheDirOpt, Channel, ChannelOpt, CrOpt, DataOpt, Fading,
                       Features, Interp, KOpt, LinkSnrOpt, MaxPerClassOpt, Modulation, SeedOpt, SnrSourceOpt,
-                      SourceEpochsOpt, VerboseOpt, takes)
+                      SourceEpochsOpt, VerboseOpt, ViewDropoutOpt, takes)
 
 
 @app.command()
@@ -33,6 +33,7 @@ def train(
     batch_size: int = typer.Option(16, "--batch-size", help="Samples per step of source training"),
     seed: SeedOpt = 0,
     finetune_backbone: bool = typer.Option(False, "--finetune-backbone", help="Train E_SRE end to end (GPU job)"),
+    view_dropout: ViewDropoutOpt = 0.0,
     verbose: VerboseOpt = False,
 ) -> None:
     """Train the system on a labeled source domain; report accuracy on every other domain."""
@@ -48,7 +49,7 @@ def train(
                   train_cfg=TrainConfig(epochs=source_epochs, batch_size=batch_size, seed=seed, device=feat.compute,
                                         finetune_backbone=finetune_backbone),
                   max_per_class=feat.max_per_class, cache_dir=feat.cache_dir, modulation=modulation, link=link_kw,
-                  say=note)
+                  view_dropout=view_dropout, say=note)
     rows = [{"domain": m["source"] + " (source, held out)", "accuracy": m["source_accuracy"]}]
     rows += [{"domain": d, "accuracy": a} for d, a in m["target_accuracy"].items()]
     fading = "" if m["link"]["kind"] == "none" else f", {m['link']['kind']} fading"

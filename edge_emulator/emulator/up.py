@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..config import DEFAULT_ADAPT_AFTER, DEFAULT_SNR_SOURCE, TrainConfig
+from ..config import DEFAULT_ADAPT_AFTER, DEFAULT_SNR_SOURCE, DEFAULT_VIEW_DROPOUT, TrainConfig
 from ..transport import KeySpace, ZenohConfig, free_port, open_session
 from .common import FrameRanges, write_json_atomic
 from .stages import merge as merge_stages
@@ -65,6 +65,7 @@ class UpOptions:
     source_epochs: int = TrainConfig.epochs
     snr_source: str = f"{DEFAULT_SNR_SOURCE:g}"
     cr: float = 0.1
+    view_dropout: float = DEFAULT_VIEW_DROPOUT  # source training and every adaptation round (config.py)
     builtin_per_class: int = 40
     max_per_class: int | None = None  # None: the checkpoint's (20 per class when training on built-in data)
     # adaptation (None: the preset's, as in `edge-emu adapt`)
@@ -114,7 +115,7 @@ def _train_source(o: UpOptions, out: Path, say, snr_source: list[float]) -> Path
     t0 = time.perf_counter()
     m = run_train(data=o.data, source=o.source, out=out, backbone=o.backbone, weights=o.weights, cr=o.cr,
                   snr_db=snr_source, num_devices=o.devices,
-                  train_cfg=TrainConfig(epochs=o.source_epochs, seed=o.seed),
+                  train_cfg=TrainConfig(epochs=o.source_epochs, seed=o.seed), view_dropout=o.view_dropout,
                   max_per_class=o.max_per_class if o.max_per_class is not None else (20 if o.data is None else None),
                   builtin_per_class=o.builtin_per_class, show_progress=False, say=say)
     tgt = ", ".join(f"{d} {a:.1%}" for d, a in m["target_accuracy"].items())
@@ -240,6 +241,7 @@ def check_options(o: UpOptions) -> dict[str, list[float] | None]:
     returns the parsed SNRs (link_snr, snr_target, snr_source; None: not given)."""
     from ..adapt.config import DEFAULT_PRESET, AdaptConfig
     from ..config import ConfigError, SystemConfig, TrainConfig, parse_snr
+    from ..models.view_dropout import check_rate
 
     if o.devices < 1:
         raise ConfigError(f"--devices must be >= 1, got {o.devices}")
@@ -257,6 +259,7 @@ def check_options(o: UpOptions) -> dict[str, list[float] | None]:
         TrainConfig(epochs=o.source_epochs, seed=o.seed).validate()
         SystemConfig(num_classes=2, num_devices=o.devices, backbone=o.backbone, feature_dim=1, cr=o.cr,
                      snr_db=snrs["snr_source"])
+    check_rate(o.view_dropout)
     return snrs
 
 
@@ -370,7 +373,7 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
                          "--stats", str(stats_dir / "server.json"), "--state-file", str(party_dir / "server.json"),
                          *common])
         ad_args = ["adapter", "--checkpoint", str(ckpt), "--state-dir", str(state_dir),
-                   "--adapt-after", str(o.adapt_after), "--seed", str(o.seed),
+                   "--adapt-after", str(o.adapt_after), "--seed", str(o.seed), "--view-dropout", f"{o.view_dropout:g}",
                    "--stats", str(stats_dir / "adapter.json"), *data_args, *common]
         for flag, v in (("--adapt-epochs", o.adapt_epochs), ("--finetune-epochs", o.finetune_epochs)):
             ad_args += [flag, str(v)] if v is not None else []
@@ -619,6 +622,8 @@ def _report(o: UpOptions, ckpt: Path, meta: dict, monitor, stats_dir: Path, K: i
         "link_snr_db": link_snr,
         "snr_estimate_db": server.get("snr_db"),
         "source_snr_db": meta["system"]["snr_db"],
+        # view dropout of the source model's training / of the adaptation rounds (models/view_dropout.py)
+        "view_dropout": {"source": meta["system"].get("view_dropout", 0.0), "adaptation": o.view_dropout},
         "fps": o.fps,
         "stream_seconds": t_stream_end - t_stream,
         "wall_seconds": time.time() - t_start,

@@ -26,6 +26,7 @@ from ..config import SystemConfig
 from .compressor import DeviceCompressors
 from .decoder import Decoder
 from .normalizer import FeatureNormalizer
+from .view_dropout import ViewDropout, check_rate
 from .extractor import FEATURE_DIMS, build_extractor, preprocess
 
 
@@ -50,6 +51,7 @@ class EdgeInferenceSystem(nn.Module):
         self.normalizer = FeatureNormalizer(cfg.num_devices, cfg.feature_dim, enabled=cfg.feature_norm)
         self.compressors = DeviceCompressors(cfg.num_devices, cfg.feature_dim, cfg.a_out, bounded=bounded)
         self.channel = make_channel(cfg)
+        self.view_dropout = ViewDropout(cfg.view_dropout)  # training only, between link and D
         self.decoder = Decoder(cfg.num_devices, cfg.a_out, cfg.num_classes, cfg.hidden)
 
     # -- construction -------------------------------------------------------------------
@@ -63,6 +65,11 @@ class EdgeInferenceSystem(nn.Module):
     def head_state_dict(self) -> dict[str, torch.Tensor]:
         """Compressors + decoder: what adaptation changes when the backbone is frozen."""
         return {k: v for k, v in self.state_dict().items() if not k.startswith(("extractor.", "channel."))}
+
+    def set_view_dropout(self, p: float) -> None:
+        """Train (and adapt) with views dropped at rate ``p`` from now on (kept in ``cfg``, so in checkpoints)."""
+        self.view_dropout.p = check_rate(p)
+        self.cfg.view_dropout = self.view_dropout.p
 
     # -- device side ----------------------------------------------------------------------
     def extract(self, views: torch.Tensor) -> torch.Tensor:
@@ -103,10 +110,12 @@ class EdgeInferenceSystem(nn.Module):
         ``snr_db``: the links' SNR of this call (one float, K floats or ``[B, K]``; the training
         loops pass ``cfg.snr_db``, evaluation the SNR it evaluates at); ``generator``: the channel
         noise (and fading gains) of this call (default: the global RNG); ``gains``: the fading gains
-        ``[B, K]`` of a fading link (default: drawn from ``generator``).
+        ``[B, K]`` of a fading link (default: drawn from ``generator``). In training, the view dropout
+        (rate ``cfg.view_dropout``) then draws from ``generator`` too.
         """
         z = self.encode_features(f)
         z_hat = self.channel(z, snr_db, generator) if gains is None else self.channel(z, snr_db, generator, gains)
+        z_hat = self.view_dropout(z_hat, generator)  # training only: models/view_dropout.py
         logits = self.decoder(z_hat)
         return (logits, z_hat) if return_received else logits
 

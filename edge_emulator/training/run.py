@@ -25,9 +25,12 @@ def run_train(*, data: str | None, source: str | None, out: Path, backbone: str 
               num_devices: int = 4, train_cfg: TrainConfig | None = None, max_per_class: int | None = None,
               cache_dir: Path | None = None, show_progress: bool | None = None, modulation: str = "qpsk",
               link: dict[str, Any] | None = None,
-              builtin_per_class: int = 60, say: Callable[[str], Any] = print) -> dict[str, Any]:
+              builtin_per_class: int = 60, view_dropout: float = 0.0,
+              say: Callable[[str], Any] = print) -> dict[str, Any]:
     """``weights``: auto | imagenet | none | PATH, resolved (after every other check) by
-    :func:`~edge_emulator.models.extractor.resolve_weights`, which ``say``s what it found."""
+    :func:`~edge_emulator.models.extractor.resolve_weights`, which ``say``s what it found.
+    ``view_dropout``: the rate at which training zeroes received views (models/view_dropout.py),
+    kept in the checkpoint's system config."""
     train_cfg = train_cfg or TrainConfig()
     train_cfg.validate()
     snr_db = snr_db if snr_db is not None else [5.0] * num_devices
@@ -35,7 +38,8 @@ def run_train(*, data: str | None, source: str | None, out: Path, backbone: str 
     link = link_overrides(**(link or {}))
     # Validate the whole configuration before any work (the classes come with the data).
     SystemConfig(num_classes=2, num_devices=num_devices, backbone=backbone, weights=weights,
-                 feature_dim=1, cr=cr, channel=channel, snr_db=snr_db, bits=bits, modulation=modulation)
+                 feature_dim=1, cr=cr, channel=channel, snr_db=snr_db, bits=bits, modulation=modulation,
+                 view_dropout=view_dropout)
     weights = resolve_weights(backbone, weights, say)
     configure_torch()
     folder = open_dataset(data, per_class=builtin_per_class)
@@ -45,7 +49,7 @@ def run_train(*, data: str | None, source: str | None, out: Path, backbone: str 
     ex = make_extractor(backbone, weights, seed=train_cfg.seed)
     system = build_system(folder, ex, backbone=backbone, weights=weights, cr=cr, channel=channel, snr_db=snr_db,
                           bits=bits, num_devices=num_devices, finetune=train_cfg.finetune_backbone, **link,
-                          modulation=modulation)
+                          modulation=modulation, view_dropout=view_dropout)
     domains = [source] + [d for d in folder.domains if d != source]
     if train_cfg.finetune_backbone:
         sets = domain_views(folder, domains, system.cfg, max_per_class)
@@ -71,7 +75,8 @@ def run_train(*, data: str | None, source: str | None, out: Path, backbone: str 
         "link": link_record(system.cfg),
         "data": str(folder.root),
         "backbone": backbone, "weights": ex.identity, "cr": cr, "a_out": system.cfg.a_out, "channel": channel,
-        "bits": bits, "snr_db": system.cfg.snr_db, "epochs": train_cfg.epochs, "batch_size": train_cfg.batch_size,
+        "bits": bits, "snr_db": system.cfg.snr_db, "view_dropout": system.cfg.view_dropout,
+        "epochs": train_cfg.epochs, "batch_size": train_cfg.batch_size,
         "seed": train_cfg.seed, "num_scenes": {d: len(s) for d, s in sets.items()},
         "skipped_images": {d: s.skipped for d, s in sets.items()},
         "feature_seconds": t_feat, "extract_seconds": extract_s, "train_seconds": train_s,
