@@ -390,7 +390,7 @@ def test_scenario_sets_ups_options_unless_given(tmp_path):
     from edge_emulator.emulator.up import UpOptions, scenario_for_data, scenario_options
 
     o = scenario_options(UpOptions(scenario="drift"))
-    assert (o.devices, o.target, o.source, o.duration, o.link_snr) == (4, "art_painting", "photo", 510.0, "5")
+    assert (o.devices, o.target, o.source, o.duration, o.link_snr) == (4, "art_painting", "photo", 600.0, "5")
     o = scenario_options(UpOptions(scenario="drift", duration=30.0, link_snr="8"))
     assert (o.duration, o.link_snr) == (30.0, "8")
     o = scenario_options(UpOptions(scenario="drift", duration=120.0), explicit={"duration"})  # given, = the default
