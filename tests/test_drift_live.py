@@ -4,7 +4,9 @@ Router, edge server, adaptation service (drift detection on, its default) and 4 
 following a signed link plan. After the initial round is live, the plan fades link 2 from the
 source SNR to -15 dB. Without any operator action the adapter notices the channel drift, runs a
 channel round (KD only, at the estimated SNRs), signs and rolls it out; the server decodes the
-new version, and no frame is decoded across versions (``mismatched`` stays 0).
+new version. Then link 2 fades on to -19 dB, below the CR policy's -16 dB: the next round rolls
+out a larger CR (new compressor and decoder shapes, a new ``a_out`` on the wire), and again no
+frame is decoded across versions (``mismatched`` stays 0) and every view fits its version.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ pytestmark = pytest.mark.slow
 
 SOURCE_SNR = 20.0
 FADED = -15.0
+DEEP = -19.0
 K = 4
 
 
@@ -75,7 +78,7 @@ def test_a_link_fade_triggers_a_channel_round_rolled_out_by_itself(ckpt, builtin
                          "--stats", str(tmp_path / "server.json"), *common])
         start("adapter", ["adapter", "--checkpoint", str(ckpt), "--state-dir", str(tmp_path / "adapter-state"),
                           "--adapt-after", "12", "--adapt-epochs", "2", "--finetune-epochs", "3", "--data", data,
-                          "--drift-hold", "3", "--drift-domain-hold", "60", "--no-cr-policy",
+                          "--drift-hold", "3", "--drift-domain-hold", "60", "--cr-boost", "0.25",
                           "--stats", str(tmp_path / "adapter.json"), *common])
         start("devices", ["device", "--checkpoint", str(ckpt), "--replay", "--ids", f"0-{K - 1}", "--fps", str(fps),
                           "--t0", str(t0), "--link-snr", f"{SOURCE_SNR:g}", "--data", data, "--domain", "render",
@@ -92,24 +95,47 @@ def test_a_link_fade_triggers_a_channel_round_rolled_out_by_itself(ckpt, builtin
         assert wait_for(lambda: (adapter_info().get("drift") or {}).get("channel", {}).get("ref_db", [None])[1]
                         is not None, 120), (adapter_info(), tails())
         assert [r["trigger"] for r in rounds()] == ["initial"]
-        # the link plan fades link 2 (signed with the deployment's key, as `up --scenario` does)
-        origin = time.time()
-        msg = {"origin": origin, "schedule": f"2:0s={SOURCE_SNR:g},2s={FADED:g}", "base_db": [SOURCE_SNR] * K,
-               "domain_times": [0.0], "domain_names": ["render"]}
-        session.put(ks.link_plan(), encode("link_plan", **msg, sig=plan_signature(key, msg, ks.system)))
+        def fade(a: float, b: float) -> float:
+            """The link plan fades link 2 from a to b dB (signed with the deployment's key, as `up --scenario` does)."""
+            origin = time.time()
+            msg = {"origin": origin, "schedule": f"2:0s={a:g},2s={b:g}", "base_db": [SOURCE_SNR] * K,
+                   "domain_times": [0.0], "domain_names": ["render"]}
+            session.put(ks.link_plan(), encode("link_plan", **msg, sig=plan_signature(key, msg, ks.system)))
+            return origin
 
-        def channel_round() -> dict | None:
-            return next((r for r in rounds() if r["trigger"] == "channel" and r["outcome"] == "committed"), None)
+        def channel_round(n: int) -> dict | None:
+            done = [r for r in rounds() if r["trigger"] == "channel" and r["outcome"] == "committed"]
+            return done[n] if len(done) > n else None
 
-        assert wait_for(lambda: channel_round() is not None, 300), (rounds(), tails())
-        r = channel_round()
-        assert r["inputs"]["step"] == "kd" and r["version"] >= 2
+        def server_on(v: int) -> bool:
+            return (monitor.status_of("server", "0") or {}).get("version") == v
+
+        origin = fade(SOURCE_SNR, FADED)
+        assert wait_for(lambda: channel_round(0) is not None, 300), (rounds(), tails())
+        r = channel_round(0)
+        assert r["inputs"]["step"] == "kd" and r["version"] >= 2 and r["inputs"]["cr"] == pytest.approx(0.1)
         assert abs(r["inputs"]["snr_db"][1] - FADED) < 3.0 and abs(r["inputs"]["snr_db"][0] - SOURCE_SNR) < 3.0
         assert r["started_at"] > origin
         # the server runs the round's version, and never decoded a frame across versions
-        assert wait_for(lambda: (monitor.status_of("server", "0") or {}).get("version") == r["version"], 60), tails()
+        assert wait_for(lambda: server_on(r["version"]), 60), tails()
         srv = monitor.status_of("server", "0")
+        a_out = srv["info"]["a_out"]
         assert srv["counters"]["mismatched"] == 0 and srv["counters"]["decoded"] > 0
+        # deeper: the CR policy's larger CR, rolled out live
+        assert wait_for(lambda: (adapter_info().get("drift") or {}).get("channel", {}).get("ref_db", [None])[1]
+                        is not None, 120), (adapter_info(), tails())
+        origin = fade(FADED, DEEP)
+        assert wait_for(lambda: channel_round(1) is not None, 400), (rounds(), tails())
+        r2 = channel_round(1)
+        assert r2["inputs"]["step"] == "dasein" and r2["inputs"]["cr"] == 0.25 and r2["started_at"] > origin
+        assert r2["inputs"]["a_out"] > a_out and r2["inputs"]["symbols_per_frame"] == K * r2["inputs"]["a_out"]
+        assert wait_for(lambda: server_on(r2["version"]), 60), tails()
+        srv = monitor.status_of("server", "0")
+        assert srv["info"]["a_out"] == r2["inputs"]["a_out"]
+        assert wait_for(lambda: (monitor.status_of("server", "0") or {}).get("frame", 0) > 0, 30)
+        srv = monitor.status_of("server", "0")
+        assert srv["counters"]["mismatched"] == 0, srv["counters"]
+        assert not {k for k in srv.get("rejected", {}) if k in ("wrong_shape", "too_large")}, srv["rejected"]
         assert all(p.alive() for p in procs.values()), tails()
     finally:
         if monitor is not None:
