@@ -433,3 +433,21 @@ def test_a_ramped_fade_through_the_servers_estimator_drifts_once_at_the_settled_
     assert len(fired) == 1, fired
     t, snr = fired[0]
     assert 50.0 <= t <= 60.0 and abs(snr + 15.0) < 0.5, fired
+
+
+@pytest.mark.parametrize("args, message", [
+    (["adapter", "--checkpoint", "/nonexistent", "--drift-z", "0"], "must be > 0"),
+    (["adapter", "--checkpoint", "/nonexistent", "--drift-hold", "-1"], "hold times"),
+    (["adapter", "--checkpoint", "/nonexistent", "--cr-boost", "1.5"], "--cr-boost must be in (0, 1]"),
+    (["adapter", "--checkpoint", "/nonexistent", "--cr-boost-below", "-5"], "hysteresis"),
+    (["server", "--checkpoint", "/nonexistent", "--snr-window", "2"], "--snr-window must be >= 4"),
+])
+def test_the_drift_options_are_checked_before_any_work(args, message):
+    from typer.testing import CliRunner
+
+    from edge_emulator.cli import app
+
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 2, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], r.output
