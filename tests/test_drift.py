@@ -45,6 +45,18 @@ def test_hold_detector_needs_the_hold_time_and_forgets_a_short_excursion():
     assert h.state is DriftState.STABLE
 
 
+def test_hold_detector_release_debounces_a_borderline_signal():
+    h = HoldDetector(10.0, release_s=5.0)
+    assert h.update(True, 0.0) is DriftState.SUSPECT
+    assert h.update(False, 4.0) is DriftState.SUSPECT  # one report within: the hold goes on
+    assert h.update(False, 8.0) is DriftState.SUSPECT
+    assert h.update(True, 10.0) is DriftState.DRIFTED  # beyond 10 s since it went SUSPECT
+    h.reset()
+    h.update(True, 0.0)
+    assert h.update(False, 1.0) is DriftState.SUSPECT
+    assert h.update(False, 6.0) is DriftState.STABLE  # within for the release time: back
+
+
 def _feed(det, values_per_link, t0=0.0):
     t, st = t0, None
     for row in values_per_link:

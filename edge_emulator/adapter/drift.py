@@ -3,7 +3,10 @@
 Two detectors, each a state machine of :class:`DriftState` (:class:`HoldDetector`)::
 
     STABLE --signal beyond its threshold--> SUSPECT --beyond for hold_s (and settled)--> DRIFTED
-    SUSPECT --back within--> STABLE;  DRIFTED stays until reset (the next round's reference)
+    SUSPECT --back within for release_s--> STABLE;  DRIFTED stays until reset (the next round's reference)
+
+(``release_s``: a debounce, so one report of a borderline signal does not restart the hold; 0 for
+the channel, whose estimates are smooth, ``domain_release_s`` = 5 s for the domain's votes.)
 
 Both are label-free: no target label is read, every threshold is set from the variability of
 the signals in the *reference* of the version that is live (the rules below; docs/adapter.md).
@@ -52,26 +55,33 @@ class DriftState(str, Enum):
 class HoldDetector:
     """One signal's state machine (module docstring): ``update(beyond, t)`` per report."""
 
-    def __init__(self, hold_s: float) -> None:
-        if not hold_s >= 0:
-            raise ValueError(f"hold time must be >= 0 s, got {hold_s}")
-        self.hold_s = float(hold_s)
+    def __init__(self, hold_s: float, release_s: float = 0.0) -> None:
+        if not (hold_s >= 0 and release_s >= 0):
+            raise ValueError(f"hold and release times must be >= 0 s, got {hold_s}, {release_s}")
+        self.hold_s, self.release_s = float(hold_s), float(release_s)
         self.state = DriftState.STABLE
         self.since: float | None = None  # when it went SUSPECT
+        self.within_since: float | None = None  # SUSPECT, but back within since then
 
     def update(self, beyond: bool, t: float, settled: bool = True) -> DriftState:
         if self.state is DriftState.DRIFTED:
             return self.state
         if not beyond:
-            self.state, self.since = DriftState.STABLE, None
-        elif self.state is DriftState.STABLE:
+            if self.state is DriftState.SUSPECT and self.release_s > 0:
+                self.within_since = t if self.within_since is None else self.within_since
+                if t - self.within_since < self.release_s:
+                    return self.state  # (no DRIFTED while within)
+            self.state, self.since, self.within_since = DriftState.STABLE, None, None
+            return self.state
+        self.within_since = None
+        if self.state is DriftState.STABLE:
             self.state, self.since = DriftState.SUSPECT, t
         if self.state is DriftState.SUSPECT and t - self.since >= self.hold_s and settled:
             self.state = DriftState.DRIFTED
         return self.state
 
     def reset(self) -> None:
-        self.state, self.since = DriftState.STABLE, None
+        self.state, self.since, self.within_since = DriftState.STABLE, None, None
 
 
 @dataclass
@@ -86,6 +96,7 @@ class DriftConfig:
     snr_settle_db: float = 1.0
     z: float = 4.0
     domain_hold_s: float = 10.0
+    domain_release_s: float = 5.0
     min_votes: int = 2
 
     def validate(self) -> None:
@@ -93,7 +104,7 @@ class DriftConfig:
 
         if not (self.snr_threshold_db > 0 and self.snr_settle_db > 0 and self.z > 0):
             raise ConfigError("drift thresholds (--drift-snr-db, --drift-z) must be > 0")
-        if not (self.snr_hold_s >= 0 and self.domain_hold_s >= 0):
+        if not (self.snr_hold_s >= 0 and self.domain_hold_s >= 0 and self.domain_release_s >= 0):
             raise ConfigError("drift hold times must be >= 0 s")
         if self.snr_calib < 2 or self.snr_settle < 1 or not 1 <= self.min_votes <= 4:
             raise ConfigError("drift: calib >= 2 estimates, settle >= 1, 1 <= min votes <= 4")
@@ -184,7 +195,7 @@ class DomainDetector:
 
     def __init__(self, cfg: DriftConfig) -> None:
         self.cfg = cfg
-        self.hold = HoldDetector(cfg.domain_hold_s)
+        self.hold = HoldDetector(cfg.domain_hold_s, cfg.domain_release_s)
         self.votes: dict[str, bool] | None = None
         self.version: int | None = None
 
