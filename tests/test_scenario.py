@@ -429,3 +429,16 @@ def test_up_scenario_bad_file_is_one_line_exit_2(tmp_path):
     p = write(tmp_path, GOOD.replace("link = 2", "link = 9"))
     r = CliRunner().invoke(app, ["up", "--scenario", str(p), "--out", str(tmp_path / "out")])
     assert r.exit_code == 2 and r.output.strip() == "error: scenario s.toml: events[0].link: 9 is outside 1..4", r.output
+
+
+def test_an_event_is_credited_to_the_round_it_called_for():
+    """A late initial round going live after a fade is not the fade's recovery: the channel round is."""
+    recs = _records()
+    t_of = SR.frame_time(0.0, 4.0, 0.0)
+    rn = [{"version": 1, "t_switch": 12.0, "trigger": "initial"}, {"version": 2, "t_switch": 20.0, "trigger": "channel"}]
+    fired = [{"at": 10.0, "t": 10.0, "kind": "snr", "text": "link 2 to -15 dB", "detail": {}}]
+    (e,) = SR.event_effects(fired, rn, recs, t_of, 10.0, 40.0)
+    assert (e["switch_version"], e["switch_trigger"], e["seconds_to_switch"]) == (2, "channel", 10.0)
+    fired[0]["kind"] = "domain"  # no domain round: the first switch after it
+    (e,) = SR.event_effects(fired, rn, recs, t_of, 10.0, 40.0)
+    assert (e["switch_version"], e["switch_trigger"]) == (1, "initial")

@@ -113,23 +113,31 @@ def round_accuracy(rnds: list[dict], records: Sequence[Record], t_of, width: flo
             r["accuracy_after"], r["labeled_after"] = accuracy_between(records, t_of, ts, min(ts + width, nxt))
 
 
+#: the adaptation round each kind of event calls for (adapter/rounds.py's triggers)
+EVENT_TRIGGER = {"snr": "channel", "domain": "domain"}
+
+
 def event_effects(fired: list[dict], rnds: list[dict], records: Sequence[Record], t_of, width: float,
                   end: float) -> list[dict[str, Any]]:
     """For each ``snr`` and ``domain`` event: the accuracy in the ``width`` seconds before it, from
-    it until the first version switch after it (or the next such event), the seconds until that
-    switch, and the accuracy from the switch until the next such event (or the end)."""
+    it until the version switch it led to (the first round live after it with the trigger it calls
+    for, :data:`EVENT_TRIGGER`; else the first switch), the seconds until that switch, and the
+    accuracy from the switch until the next such event (or the end)."""
     marks = sorted(f["at"] for f in fired if f["kind"] in ("snr", "domain"))
     out = []
     for f in fired:
         if f["kind"] not in ("snr", "domain"):
             continue
         nxt = next((m for m in marks if m > f["at"]), end)
-        sw = next((r for r in rnds if r["t_switch"] is not None and f["at"] <= r["t_switch"] < nxt), None)
+        live = [r for r in rnds if r["t_switch"] is not None and f["at"] <= r["t_switch"] < nxt]
+        want = EVENT_TRIGGER[f["kind"]]  # the round this event calls for, when the rounds say their trigger
+        sw = next((r for r in live if r.get("trigger") == want), None) or next(
+            (r for r in live if r.get("trigger") is None), None) or (live[0] if live else None)
         before, nb = accuracy_between(records, t_of, f["at"] - width, f["at"])
         dip, nd = accuracy_between(records, t_of, f["at"], sw["t_switch"] if sw else nxt)
         e = {"at": f["at"], "kind": f["kind"], "text": f["text"], "accuracy_before": before, "frames_before": nb,
              "accuracy_until_switch": dip, "frames_until_switch": nd,
-             "switch_version": sw["version"] if sw else None,
+             "switch_version": sw["version"] if sw else None, "switch_trigger": sw.get("trigger") if sw else None,
              "seconds_to_switch": round(sw["t_switch"] - f["at"], 2) if sw else None}
         if sw:
             e["accuracy_after_switch"], e["frames_after_switch"] = accuracy_between(records, t_of, sw["t_switch"], nxt)

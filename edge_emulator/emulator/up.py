@@ -484,12 +484,20 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
                 if c.name == name:
                     c.stop(15)
         report = _report(o, ckpt, meta, monitor, stats_dir, K, link_snr, t_start, t_stream, t_stream_end, crashed)
-        report["rounds"] = _rounds(report, _read(stats_dir / "adapter.json"), monitor, float(t0), o.fps, t_stream,
-                                   t_stream_end)
+        try:
+            report["rounds"] = _rounds(report, _read(stats_dir / "adapter.json"), monitor, float(t0), o.fps, t_stream,
+                                       t_stream_end)
+        except Exception as exc:  # noqa: BLE001 - the rest of the report stands
+            log.exception("rounds")
+            report["rounds_error"] = f"{type(exc).__name__}: {exc}"
         if run_scn is not None:
             run_scn.close()
-            report["scenario"] = run_scn.report(report, _read(stats_dir / "adapter.json"), float(t0), o.fps,
-                                                t_stream_end)
+            try:  # the run's report is written whatever happens to its scenario section
+                report["scenario"] = run_scn.report(report, _read(stats_dir / "adapter.json"), float(t0), o.fps,
+                                                    t_stream_end)
+            except Exception as exc:  # noqa: BLE001
+                log.exception("scenario report")
+                report["scenario_error"] = f"{type(exc).__name__}: {exc}"
         for c in children:
             if c.name == "router":
                 c.stop(10)
@@ -519,9 +527,13 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
 
         sc = report["scenario"]
         png = path.with_name(path.stem + "-timeline.png")
-        sc["png"] = str(plot_timeline(png, sc["windows"], sc["samples"], sc["events"], sc["rounds"],
-                                      title=f"scenario {sc['name']}: {report.get('source_domain')} source, "
-                                            f"{report['devices']} devices", set_db=sc.get("snr_set_db")))
+        try:
+            sc["png"] = str(plot_timeline(png, sc["windows"], sc["samples"], sc["events"], sc["rounds"],
+                                          title=f"scenario {sc['name']}: {report.get('source_domain')} source, "
+                                                f"{report['devices']} devices", set_db=sc.get("snr_set_db")))
+        except Exception as exc:  # noqa: BLE001 - the JSON report is written all the same
+            log.exception("timeline plot")
+            sc["png_error"] = f"{type(exc).__name__}: {exc}"
     write_json_atomic(path, report)
     report["report_path"] = str(path)
     return report
