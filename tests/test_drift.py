@@ -314,9 +314,10 @@ def _train_and_finish(core):
 
 
 def test_the_adaptation_service_runs_channel_domain_and_larger_cr_rounds_by_itself(tmp_path):
-    """Initial round; a held fade of link 2 -> a KD-only channel round at the new SNRs; a domain
-    drift during a round waits, then restarts the collection (old offers refused) and runs full
-    DASEIN; a fade below the CR policy's threshold rolls out a larger a_out; all persisted."""
+    """Initial round; a held fade of link 2 -> a KD-only channel round at the new SNRs (health is
+    not judged meanwhile); a domain drift restarts the collection (old offers refused) and runs
+    full DASEIN, a channel drift during it waits and runs after it; a fade below the CR policy's
+    threshold rolls out a larger a_out; all persisted."""
     from edge_emulator.adapter.core import AdapterCore
     from edge_emulator.cache import FeatureSet
     from edge_emulator.emulator.common import FrameClock
@@ -350,47 +351,56 @@ def test_the_adaptation_service_runs_channel_domain_and_larger_cr_rounds_by_itse
         r2 = core.poll_rounds()
         assert r2["trigger"] == "channel" and r2["inputs"]["snr_db"] == [5.0, -15.0, 5.0, 5.0]
         assert r2["inputs"]["step"] == "kd" and core.state == "training"
-        # a domain drift while the channel round is open: queued, not started beside it
-        bad = _health(conf=0.4, ent=1.5, kept=0.2, mmd=1.0, version=1.0)
-        core.on_health(bad)
-        assert core.poll_rounds() is None and core.sched.pending["trigger"] == "domain"
+        # the health of a version about to be replaced is not judged while a round is open
+        core.on_health(_health(conf=0.4, ent=1.5, kept=0.2, mmd=1.0, version=1.0))
+        assert core.poll_rounds() is None and core.sched.pending is None
         new, hist = core.train()
         assert hist["implementation"].endswith("(KD only)")
         assert new.cfg.snr_db == [5.0, -15.0, 5.0, 5.0] and new.cfg.a_out == system.cfg.a_out
         v2 = core.make_rollout(new, hist)
         core.finish(v2, time.time())
         assert core.st["rounds"][1]["outcome"] == "committed" and core.st["rounds"][1]["version"] == 2
-        # the queued domain round starts now: the collection restarts
+        # version 2's health against its own reference, the channel calibrated again: a domain drift
+        for _ in range(3):
+            _snr(core, [5, -15, 5, 5])
+        core.on_health(_health(conf=0.4, ent=1.5, kept=0.2, mmd=1.0, version=2.0))
         r3 = core.poll_rounds()
         assert r3["trigger"] == "domain" and core.state == "collecting" and core.store.num_complete == 0
         with pytest.raises(WireError) as e:  # an offer of a frame before the drift
             core.on_offer(_offer(now_frame - 10, 0, rng.normal(size=A_IN)), 0)
         assert e.value.reason == "stale_offer"
         assert not core.ready()
+        # a channel drift (link 3) during the domain round: queued behind it, never beside it
+        for _ in range(2):
+            _snr(core, [5, -15, -15, 5])
+        assert core.poll_rounds() is None and core.sched.pending["trigger"] == "channel"
         _collect(core, range(r3_from := core.st["collect_from"], r3_from + 6), rng, shift=1.0)
         assert core.ready()
         core.start_training()
         v3, _ = _train_and_finish(core)
         r3 = core.st["rounds"][2]
         assert (r3["trigger"], r3["version"], r3["inputs"]["n_target"], r3["inputs"]["step"]) == ("domain", 3, 6, "dasein")
+        r4 = core.poll_rounds()  # the queued channel round, at the SNRs it was asked for
+        assert r4["trigger"] == "channel" and r4["inputs"]["snr_db"] == [5.0, -15.0, -15.0, 5.0]
+        v4, _ = _train_and_finish(core)
         # a fade below -16 dB: the CR policy's larger CR, a new a_out in the signed bundles
         for _ in range(3):
-            _snr(core, [5, -15, 5, 5])
+            _snr(core, [5, -15, -15, 5])
         for _ in range(2):
-            _snr(core, [5, -19, 5, 5])
-        r4 = core.poll_rounds()
-        assert r4["inputs"]["cr"] == 0.5 and r4["inputs"]["step"] == "dasein"
-        assert r4["inputs"]["symbols_per_frame"] == K * 16
-        v4, new4 = _train_and_finish(core)
-        assert new4.cfg.a_out == 16 and core.st["rollouts"][v4]["a_out"] == 16
-        header = json.loads(decode(core.bundles(v4)["server"], "weights")["header"])
+            _snr(core, [5, -19, -15, 5])
+        r5 = core.poll_rounds()
+        assert r5["inputs"]["cr"] == 0.5 and r5["inputs"]["step"] == "dasein"
+        assert r5["inputs"]["symbols_per_frame"] == K * 16
+        v5, new5 = _train_and_finish(core)
+        assert new5.cfg.a_out == 16 and core.st["rollouts"][v5]["a_out"] == 16
+        header = json.loads(decode(core.bundles(v5)["server"], "weights")["header"])
         assert header["meta"]["a_out"] == 16
-        assert [r["trigger"] for r in core.st["rounds"]] == ["initial", "channel", "domain", "channel"]
+        assert [r["trigger"] for r in core.st["rounds"]] == ["initial", "channel", "domain", "channel", "channel"]
     finally:
         core.close()
     again = AdapterCore(system, src, tmp_path / "state", **kw)  # a restart keeps the rounds and the teacher
     try:
-        assert [r["number"] for r in again.st["rounds"]] == [1, 2, 3, 4] and again.live_cr() == 0.5
+        assert [r["number"] for r in again.st["rounds"]] == [1, 2, 3, 4, 5] and again.live_cr() == 0.5
         assert again.teacher is not system and again.teacher.cfg.a_out == 16
     finally:
         again.close()

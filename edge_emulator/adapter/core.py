@@ -408,8 +408,16 @@ class AdapterCore:
         with self._lock:
             self.health = dict(health)
             if self.watching():
-                self.domain.update(health, self.st["version"], now,
-                                   channel_quiet=self.channel.state is DriftState.STABLE)
+                self.domain.update(health, self.st["version"], now, channel_quiet=self._domain_may_judge())
+
+    def _domain_may_judge(self) -> bool:
+        """The domain is judged only while no round is open or pending (the live version's
+        reference is about to be replaced) and the channel is STABLE against a calibrated
+        reference (or has no estimate at all: a digital link): a fading link also moves the health."""
+        if self.sched.open_round is not None or self.sched.pending is not None:
+            return False
+        no_estimate = self.snr_est is None or all(math.isnan(e) for e in self.snr_est)
+        return self.channel.state is DriftState.STABLE and (self.channel.calibrated or no_estimate)
 
     def watching(self) -> bool:
         """Whether the drift detectors run: enabled, and a version from a round is live."""

@@ -31,7 +31,8 @@ four signals of the live window against the version's reference window (n_ref fr
 
 The domain is beyond when at least ``min_votes`` (2) of the four are (one noisy signal is not
 enough: a design choice), for ``hold_s``, judged only while the window and the reference are full
-and of the live version, and while the channel detector is STABLE: a fading link also lowers the
+and of the live version, while no round is open or pending (the adapter's
+``_domain_may_judge``), and while the channel detector is STABLE: a fading link also lowers the
 confidence and moves the received features, and the channel round comes first (its version's
 fresh reference then judges the domain again).
 """
