@@ -171,25 +171,30 @@ def set_curves(plan, end: float) -> list[list[list[float]]]:
     return out
 
 
+ROUND_COLOUR = "tab:purple"  # the links take tab10's first colours
+
+
 def plot_timeline(path: Path, wins: list[dict], samples: list[dict], fired: list[dict], rnds: list[dict],
                   title: str = "", set_db: list[list[list[float]]] | None = None) -> Path:
     """Accuracy per window (the version live in each labeled) and per-link SNR (set: dashed, from
     ``set_db`` breakpoints or else the samples; the server's estimate: solid) over time; scenario
-    events (grey, dotted), device outages (red band) and version switches (rounds, green) marked."""
+    events (grey, dotted), device outages (red band) and version switches (rounds, purple) marked."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(11, 6.8), sharex=True, gridspec_kw={"height_ratios": [1.1, 1]})
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(12.5, 6.8), sharex=True, gridspec_kw={"height_ratios": [1.1, 1]})
     xs = [(w["t0"] + w["t1"]) / 2 for w in wins if w["accuracy"] is not None]
     ys = [100 * w["accuracy"] for w in wins if w["accuracy"] is not None]
     a1.step([w["t0"] for w in wins] + [wins[-1]["t1"]] if wins else [],
             [100 * (w["accuracy"] or 0) for w in wins] + ([100 * (wins[-1]["accuracy"] or 0)] if wins else []),
             where="post", color="tab:blue", alpha=0.35)
     a1.plot(xs, ys, "o-", color="tab:blue", label="accuracy per window")
-    for w in wins:
-        if w["version"] is not None and w["accuracy"] is not None:
+    last = None
+    for w in wins:  # the version live, labeled where it changes
+        if w["version"] is not None and w["accuracy"] is not None and w["version"] != last:
+            last = w["version"]
             a1.annotate(f"v{w['version']}", ((w["t0"] + w["t1"]) / 2, 100 * w["accuracy"]), textcoords="offset points",
                         xytext=(0, 5), ha="center", fontsize=7, color="tab:blue")
     a1.set_ylabel("accuracy (%)")
@@ -221,13 +226,13 @@ def plot_timeline(path: Path, wins: list[dict], samples: list[dict], fired: list
     for r in rnds:  # a round from its opening to its version going live
         if r.get("t_start") is not None:
             a1.axvspan(r["t_start"], r["t_switch"] if r.get("t_switch") is not None else (r.get("t_end") or r["t_start"]),
-                       color="tab:green", alpha=0.10)
+                       color=ROUND_COLOUR, alpha=0.10)
     for ax in (a1, a2):
         for f in fired:
             ax.axvline(f["t"], color="0.4", linestyle=":", linewidth=1)
         for r in rnds:
             if r["t_switch"] is not None:
-                ax.axvline(r["t_switch"], color="tab:green", linewidth=1.4, alpha=0.8)
+                ax.axvline(r["t_switch"], color=ROUND_COLOUR, linewidth=1.4, alpha=0.8)
         ax.grid(alpha=0.3)
     top = a1.get_ylim()[1]
     for f in fired:
@@ -236,9 +241,9 @@ def plot_timeline(path: Path, wins: list[dict], samples: list[dict], fired: list
         if r["t_switch"] is not None:
             why = f" ({r['trigger']})" if r.get("trigger") else ""
             a1.text(r["t_switch"], 2, f" v{r['version']}{why}", rotation=90, va="bottom", ha="left", fontsize=7,
-                    color="tab:green")
-    a1.legend(fontsize=8, loc="lower left")
-    a2.legend(fontsize=7, ncol=max(1, K), loc="lower left")
+                    color=ROUND_COLOUR)
+    a1.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    a2.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     if title:
         fig.suptitle(title)
     fig.tight_layout()
