@@ -88,6 +88,7 @@ class SystemConfig:
     csi: str = "perfect"
     pilots: int = 4
     shadowing_db: float = 0.0
+    equalizer: str = "zf"  # the analog fading link's receiver: zf | mmse (channels/fading.py)
     view_dropout: float = 0.0  # training only: P(a received view is zeroed), models/view_dropout.py
 
     def __post_init__(self) -> None:

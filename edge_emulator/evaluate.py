@@ -60,13 +60,14 @@ def run_eval(*, checkpoint: Path, data: str | None, domain: str, snr: str | None
              bits: int | None = None, out: Path | None = None, max_per_class: int | None = None,
              cache_dir: Path | None = None, seed: int = 0, device: str = "cpu", fading: str | None = None,
              rician_k: float | None = None, coherence: int | None = None, csi: str | None = None,
-             pilots: int | None = None, shadowing_db: float | None = None, snr_schedule: str | None = None,
+             pilots: int | None = None, shadowing_db: float | None = None, equalizer: str | None = None,
+             snr_schedule: str | None = None,
              interp: str = "step", fps: float = 4.0) -> dict[str, Any]:
     """Accuracy of the checkpoint on ``domain`` over its link at ``snr`` (default: the checkpoint's SNR).
 
     The SNR goes from here into every call of the link block (``predict_over_link``); nothing in the
     loaded system is changed. ``channel`` / ``bits`` and the link model (``fading``, ``rician_k``,
-    ``coherence`` in frames, ``csi``, ``pilots``, ``shadowing_db``; channels/fading.py) override the
+    ``coherence`` in frames, ``csi``, ``pilots``, ``shadowing_db``, ``equalizer``; channels/fading.py) override the
     checkpoint's link where given (None: the checkpoint's, an AWGN link for checkpoints older than
     fading). The data set's samples are the frames, in order; the noise and gains come from
     ``torch.Generator().manual_seed(seed)``. ``snr_schedule`` (channels/schedule.py, ``interp`` step
@@ -75,8 +76,8 @@ def run_eval(*, checkpoint: Path, data: str | None, domain: str, snr: str | None
     from .channels import SnrSchedule
 
     # every option is checked before any work
-    link_kw = link_overrides(fading=fading, rician_k=rician_k, coherence=coherence, csi=csi, pilots=pilots,
-                             shadowing_db=shadowing_db)
+    link_kw = link_overrides(channel or "analog", fading=fading, rician_k=rician_k, coherence=coherence, csi=csi,
+                             pilots=pilots, shadowing_db=shadowing_db, equalizer=equalizer)
     if not fps > 0:
         raise ConfigError(f"--fps must be > 0, got {fps}")
     configure_torch()

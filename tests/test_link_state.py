@@ -130,6 +130,40 @@ def test_the_stacked_training_link_is_the_fading_block_per_model():
     assert with_link(StackedHeads(systems), cfg_of()).channel_block is None
 
 
+def test_mmse_equaliser_is_zf_scaled_and_bounds_the_noise_of_deep_fades():
+    """equalizer="mmse": s_hat = conj(h) y / (|h|^2 + N0) = ZF * |h|^2 / (|h|^2 + N0); with perfect CSI
+    the noise power per real sample of a frame is N0 |h|^2 / (|h|^2 + N0)^2 <= 1/4 (ZF: N0 / |h|^2)."""
+    from edge_emulator.channels import FadingAnalogLink, FadingModel, draw_gains
+
+    n, a, snr = 20_000, 8, 5.0
+    n0 = 10 ** (-snr / 10)
+    h = draw_gains(FadingModel("rayleigh"), (n,), 1, gen(1))
+    z = torch.zeros(n, 1, a)  # the output is the equalised noise alone
+    zf = FadingAnalogLink(FadingModel("rayleigh"))(z, snr, gen(2), gains=h)
+    mmse = FadingAnalogLink(FadingModel("rayleigh"), equalizer="mmse")(z, snr, gen(2), gains=h)
+    g2 = h.abs().pow(2)
+    torch.testing.assert_close(mmse, zf * (g2 / (g2 + n0)).unsqueeze(-1), rtol=1e-4, atol=1e-6)
+    expected = (n0 * g2 / (g2 + n0) ** 2).flatten()  # per frame
+    measured = mmse.pow(2).mean(-1).flatten()
+    assert expected.max() <= 0.25 + 1e-6
+    mean, se = measured.mean(), measured.std() / math.sqrt(n)
+    assert abs(mean - expected.mean()) <= SIGMAS * se, (float(mean), float(expected.mean()))
+    assert zf.pow(2).mean(-1).max() > 100 * measured.max()  # ZF: the deep fades' noise explodes
+    clean = FadingAnalogLink(FadingModel("rayleigh"), equalizer="mmse")(torch.ones(4, 1, a), float("inf"), gen(3))
+    torch.testing.assert_close(clean, torch.ones(4, 1, a))  # N0 = 0: MMSE is ZF
+
+
+def test_mmse_is_the_analog_links_equaliser_only():
+    from edge_emulator.channels import FadingModel, build_channel
+    from edge_emulator.config import ConfigError
+
+    with pytest.raises(ConfigError, match="analog link"):
+        build_channel("digital", 4, fading=FadingModel("rayleigh"), equalizer="mmse")
+    with pytest.raises(ConfigError, match="equaliser"):
+        build_channel("analog", 4, fading=FadingModel("rayleigh"), equalizer="dfe")
+    assert build_channel("analog", 4, fading=FadingModel("rayleigh"), equalizer="mmse").equalizer == "mmse"
+
+
 # --- evaluation leaves the system alone -------------------------------------------------------
 
 
@@ -189,7 +223,7 @@ def test_a_checkpoint_with_channel_buffers_and_no_link_fields_still_loads(tmp_pa
     state["channel.noise_var"] = torch.pow(10.0, -state["channel.snr_db"] / 10)
     save_file(state, str(ckpt / "model.safetensors"))
     meta = json.loads((ckpt / "config.json").read_text())
-    for name in ("fading", "rician_k", "coherence", "csi", "pilots", "shadowing_db"):
+    for name in ("fading", "rician_k", "coherence", "csi", "pilots", "shadowing_db", "equalizer"):
         meta["system"].pop(name)
     (ckpt / "config.json").write_text(json.dumps(meta))
     loaded, _ = load_checkpoint(ckpt, with_extractor=False)
@@ -257,6 +291,8 @@ def test_adapt_over_rayleigh_links(builtin_small, tmp_path):
     (["adapt", "--source", "a", "--target", "b", "--fading", "rayleigh", "--coherence", "0"], "coherence"),
     (["experiment", "snr-sweep", "--csi", "estimated", "--pilots", "0"], "pilots"),
     (["eval", "--checkpoint", "nowhere", "--domain", "d", "--shadowing-db", "-1"], "shadowing"),
+    (["train", "--channel", "digital", "--fading", "rayleigh", "--equalizer", "mmse"], "analog link"),
+    (["train", "--equalizer", "dfe"], "'dfe' is not one of"),
     (["train", "--fading", "nakagami"], "'nakagami' is not one of"),
     (["experiment", "snr-sweep", "--csi", "genie"], "'genie' is not one of"),
 ])

@@ -14,8 +14,10 @@ from torch import nn
 
 from .awgn import SNR, AWGNChannel, ComplexAWGN, noise_power, snr_db_to_noise_var, snr_vector
 from .digital import DigitalLink, check_link_args
+from ..config import ConfigError
 from .fading import (
     CSI_MODES,
+    EQUALIZERS,
     FADING_KINDS,
     FadingAnalogLink,
     FadingDigitalLink,
@@ -31,6 +33,7 @@ KINDS = ("analog", "digital")
 
 __all__ = [
     "CSI_MODES",
+    "EQUALIZERS",
     "FADING_KINDS",
     "FadingAnalogLink",
     "FadingDigitalLink",
@@ -71,6 +74,7 @@ def build_channel(
     fading: FadingModel | None = None,
     csi: str = "perfect",
     pilots: int = 4,
+    equalizer: str = "zf",
 ) -> nn.Module:
     """The stateless block of a link: ``AWGNChannel`` for ``kind="analog"`` (eq. 3), ``DigitalLink``
     for ``"digital"`` (eqs. 17-24); with ``fading`` (a :class:`FadingModel` other than plain AWGN) or
@@ -78,13 +82,19 @@ def build_channel(
     called as ``block(z, snr_db, generator[, gains])``.
 
     The digital arguments are validated for both kinds so a bad configuration fails early.
+    ``equalizer`` (``zf`` | ``mmse``) is the analog fading link's (the digital link demaps the ZF
+    symbols: ``mmse`` with ``digital`` is refused).
     """
     if kind not in KINDS:
         raise ValueError(f"unknown channel kind {kind!r}: use one of {KINDS}")
     check_link_args(bits, r, modulation, mapping)
+    if equalizer not in EQUALIZERS:
+        raise ConfigError(f"unknown equaliser {equalizer!r}: use one of {', '.join(EQUALIZERS)}")
+    if kind == "digital" and equalizer != "zf":
+        raise ConfigError("the MMSE equaliser is the analog link's: the digital link demaps the zero-forced symbols")
     if (fading is not None and not fading.is_awgn) or csi != "perfect":
         model = fading if fading is not None else FadingModel("none")
-        return (FadingAnalogLink(model, csi, pilots) if kind == "analog"
+        return (FadingAnalogLink(model, csi, pilots, equalizer) if kind == "analog"
                 else FadingDigitalLink(model, csi, pilots, bits, modulation, mapping, r))
     if kind == "analog":
         return AWGNChannel(num_devices)

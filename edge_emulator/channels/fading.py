@@ -28,7 +28,8 @@ Conventions
 * Fading. Rayleigh ``h ~ CN(0, 1)``; Rician ``h = sqrt(K/(K+1)) + sqrt(1/(K+1)) CN(0, 1)`` (K-factor
   linear, line-of-sight phase 0); ``none``: ``h = 1``. Shadowing multiplies by ``10 ** (S / 20)``,
   ``S ~ N(0, sigma_dB^2)``. Gains are complex ``[..., B, K]`` (complex64 for float32 ``z``).
-* Receiver. Zero-forcing equalisation ``x_hat = y / h_hat``. ``csi="perfect"``: ``h_hat = h``.
+* Receiver. Zero-forcing equalisation ``x_hat = y / h_hat`` (the analog link may use the linear MMSE
+  equaliser instead, ``equalizer="mmse"``: :class:`FadingAnalogLink`). ``csi="perfect"``: ``h_hat = h``.
   ``csi="estimated"``: each frame carries a preamble of ``pilots`` known symbols with the data's
   symbol energy, and the receiver uses the least-squares estimate over them at the link's SNR,
   ``h_hat = mean_i(y_i / p_i) = h + e``, ``e ~ CN(0, N0 / pilots)`` (one estimate per frame, not
@@ -82,6 +83,8 @@ from .quantizer import dac, quantize_index
 
 FADING_KINDS = ("none", "rayleigh", "rician")
 CSI_MODES = ("perfect", "estimated")
+#: the analog receiver's equaliser: zero-forcing y / h_hat, or linear MMSE conj(h_hat) y / (|h_hat|^2 + N0)
+EQUALIZERS = ("zf", "mmse")
 
 Generators = torch.Generator | Sequence[torch.Generator] | None
 
@@ -256,6 +259,8 @@ class _FadingBlock(nn.Module):
     def extra_repr(self) -> str:
         m = self.model
         s = f"fading={m.kind!r}, coherence={m.coherence}, csi={self.csi!r}"
+        if getattr(self, "equalizer", "zf") != "zf":
+            s += f", equalizer={self.equalizer!r}"
         if m.kind == "rician":
             s += f", k_factor={m.k_factor:g}"
         if self.csi == "estimated":
@@ -268,10 +273,26 @@ class _FadingBlock(nn.Module):
 class FadingAnalogLink(_FadingBlock):
     """Analog link over block fading: ``forward(z [..., B, K, a], snr_db, generator, gains) -> z_hat``.
 
-    Reals paired into complex symbols, ``y = h s + n``, ZF with ``h`` or its pilot estimate, pairs
-    split again (module docstring). Same in train and eval mode; differentiable in ``z``.
-    ``return_gains=True`` returns ``(z_hat, h, h_hat)``.
+    Reals paired into complex symbols, ``y = h s + n``, equalised with ``h`` or its pilot estimate
+    ``h_hat``, pairs split again (module docstring). Same in train and eval mode; differentiable in
+    ``z``. ``return_gains=True`` returns ``(z_hat, h, h_hat)``.
+
+    ``equalizer``: ``"zf"`` (default) ``s_hat = y / h_hat``: unbiased, but a deep fade multiplies the
+    noise by ``1 / |h_hat|^2``, and over Rayleigh fading ``E[1 / |h|^2]`` is infinite (the noise of
+    a frame is unbounded). ``"mmse"``: the linear MMSE estimate of the symbol (energy 2, noise
+    ``CN(0, 2 N0)``), ``s_hat = conj(h_hat) y / (|h_hat|^2 + N0)`` = the ZF output scaled by
+    ``|h_hat|^2 / (|h_hat|^2 + N0)``: a faded frame is shrunk towards 0 instead of amplified (with
+    perfect CSI its noise power per real sample is ``N0 |h|^2 / (|h|^2 + N0)^2 <= 1/4`` whatever the
+    fade; ZF: ``N0 / |h|^2``), equal to ZF as ``N0 -> 0``. Biased (``E[s_hat | s] = s |h|^2 /
+    (|h|^2 + N0)``). With an estimated gain it is the mismatched MMSE (``h_hat`` taken as the gain).
     """
+
+    def __init__(self, model: FadingModel | None = None, csi: str = "perfect", pilots: int = 4,
+                 equalizer: str = "zf"):
+        super().__init__(model, csi, pilots)
+        if equalizer not in EQUALIZERS:
+            raise ConfigError(f"unknown equaliser {equalizer!r}: use one of {', '.join(EQUALIZERS)}")
+        self.equalizer = equalizer
 
     def forward(self, z: Tensor, snr_db: SNR, generator: Generators = None, gains: Tensor | None = None,
                 return_gains: bool = False):
@@ -286,7 +307,11 @@ class FadingAnalogLink(_FadingBlock):
         s = torch.complex(zp[..., 0::2], zp[..., 1::2])  # energy 2 per symbol
         y = self.fade(s, h, snr_db, generator, energy=2.0)
         h_hat = self.receiver_gain(h, snr_db, generator)
-        s_hat = y / h_hat.unsqueeze(-1)
+        if self.equalizer == "zf":
+            s_hat = y / h_hat.unsqueeze(-1)
+        else:  # linear MMSE for symbols of energy 2 in CN(0, 2 N0): conj(h) / (|h|^2 + N0)
+            n0 = noise_power(snr_db, h.shape, _real_dtype(z.dtype), z.device)
+            s_hat = y * (h_hat.conj() / (h_hat.abs().pow(2) + n0)).unsqueeze(-1)
         z_hat = torch.stack((s_hat.real, s_hat.imag), dim=-1).flatten(-2)[..., :a].to(z.dtype)
         return (z_hat, h, h_hat) if return_gains else z_hat
 

@@ -114,7 +114,7 @@ def adapt(
     k = 4
     snr_s = parse_snr(snr_source, k)
     snr_t = parse_snr(snr_target, k) if snr_target is not None else snr_s
-    link_kw = link.overrides()  # the link model (fading, CSI, ...) of training and evaluation alike
+    link_kw = link.overrides(channel)  # the link model (fading, CSI, ...) of training and evaluation alike
     weights = feat.resolve(say=note)
     folder, src, tgt, sys_cfg, ex = _load(feat.data, source, target, backbone=feat.backbone, weights=weights,
                                           seed=seed, cr=cr, channel=channel, bits=bits, snr_s=snr_s, num_devices=k,

@@ -127,7 +127,7 @@ def snr_sweep(
     crs_v, snrs_v = _floats(crs, "--crs"), _floats(snrs, "--snrs")
     ideal = None if ideal_snrs in (None, "none") else _floats(ideal_snrs, "--ideal-snrs")
     methods = ("test-d", "dann", "dasein-s1", "dasein") + (() if ideal_snrs == "none" else ("ideal",))
-    link_kw = link.overrides()  # every model trained and evaluated over this link model
+    link_kw = link.overrides(channel)  # every model trained and evaluated over this link model
     kw = _sweep_args(verbose, seeds, feat, ad)
     run_snr_sweep(out=out, seeds=seeds, task=tasks, crs=crs_v, snrs=snrs_v, snr_source=snr_source, channel=channel,
                   link=link_kw,

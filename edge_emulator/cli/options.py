@@ -94,6 +94,11 @@ class CSI(StrEnum):
     estimated = "estimated"
 
 
+class Equalizer(StrEnum):
+    zf = "zf"
+    mmse = "mmse"
+
+
 class Interp(StrEnum):
     step = "step"
     linear = "linear"
@@ -148,6 +153,7 @@ CoherenceOpt = Annotated[Optional[int], typer.Option("--coherence", help="Cohere
 CSIOpt = Annotated[Optional[CSI], typer.Option("--csi", help="Receiver's gain for zero-forcing: perfect, or estimated (LS on --pilots pilots); default perfect")]
 PilotsOpt = Annotated[Optional[int], typer.Option("--pilots", help="Pilot symbols per frame for --csi estimated (default 4)")]
 ShadowingOpt = Annotated[Optional[float], typer.Option("--shadowing-db", "--shadowing", help="Log-normal shadowing sigma in dB (default 0: none)")]
+EqualizerOpt = Annotated[Optional[Equalizer], typer.Option("--equalizer", help="Analog fading link's receiver: zf (y / h, default) or mmse (conj(h) y / (|h|^2 + N0): bounded noise in deep fades)")]
 
 
 @dataclass
@@ -162,12 +168,14 @@ class Link:
     csi: CSIOpt = None
     pilots: PilotsOpt = None
     shadowing_db: ShadowingOpt = None
+    equalizer: EqualizerOpt = None
 
-    def overrides(self) -> dict[str, Any]:
-        """The flags given, as SystemConfig fields; a bad value is refused at once (ConfigError)."""
+    def overrides(self, channel: str = "analog") -> dict[str, Any]:
+        """The flags given, as SystemConfig fields for a ``channel`` link; a bad value is refused at
+        once (ConfigError)."""
         from ..channels.link import link_overrides
 
-        return link_overrides(**{k: value(v) for k, v in dataclasses.asdict(self).items()})
+        return link_overrides(value(channel), **{k: value(v) for k, v in dataclasses.asdict(self).items()})
 
 
 @dataclass

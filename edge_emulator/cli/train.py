@@ -42,7 +42,7 @@ def train(
 
     setup_logging(verbose)
     snr_db = parse_snr(snr_source, devices)
-    link_kw = link.overrides()  # the link model trained over (checked before any work)
+    link_kw = link.overrides(channel)  # the link model trained over (checked before any work)
     feat.check()
     m = run_train(data=feat.data, source=source, out=out, backbone=feat.backbone, weights=feat.weights, cr=cr,
                   snr_db=snr_db, channel=channel, bits=bits, num_devices=devices,

@@ -45,6 +45,8 @@ def channel_key(channel: str, link: dict) -> str:
         parts.append(f"est{c.pilots}")
     if c.shadowing_db:
         parts.append(f"sh{c.shadowing_db:g}")
+    if c.equalizer != "zf":
+        parts.append(c.equalizer)
     return "-".join(parts)
 
 
@@ -106,7 +108,7 @@ def run_snr_sweep(*, data: str | None, out: Path, seeds: int = 1, task: str = "p
     for d in kd_directions:
         if d not in ("hinton", "paper"):
             raise ConfigError(f"unknown KD direction {d!r}; choose hinton or paper")
-    link = link_overrides(**(link or {}))
+    link = link_overrides(channel, **(link or {}))
     chan = channel_key(channel, link)
     folder, sets, weights_id, src, tgt, store = _setup(data, out, task, backbone, weights, cache_dir, max_per_class,
                                                        device, show_progress)

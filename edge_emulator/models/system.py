@@ -37,7 +37,7 @@ def make_channel(cfg: SystemConfig, num_devices: int | None = None) -> nn.Module
     check_link(cfg)
     return build_channel(cfg.channel, cfg.num_devices if num_devices is None else num_devices, bits=cfg.bits,
                          modulation=cfg.modulation, mapping=cfg.mapping, r=cfg.rsin_r, fading=link_model(cfg),
-                         csi=cfg.csi, pilots=cfg.pilots)
+                         csi=cfg.csi, pilots=cfg.pilots, equalizer=cfg.equalizer)
 
 
 class EdgeInferenceSystem(nn.Module):

@@ -35,7 +35,7 @@ def run_train(*, data: str | None, source: str | None, out: Path, backbone: str 
     train_cfg.validate()
     snr_db = snr_db if snr_db is not None else [5.0] * num_devices
     # the link model (--fading, --csi, ...: channels/link.py; None: AWGN), trained over and kept in the checkpoint
-    link = link_overrides(**(link or {}))
+    link = link_overrides(channel, **(link or {}))
     # Validate the whole configuration before any work (the classes come with the data).
     SystemConfig(num_classes=2, num_devices=num_devices, backbone=backbone, weights=weights,
                  feature_dim=1, cr=cr, channel=channel, snr_db=snr_db, bits=bits, modulation=modulation,
