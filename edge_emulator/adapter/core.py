@@ -442,14 +442,16 @@ class AdapterCore:
             how = self.sched.request(Trigger.CHANNEL, now, f"links {[k + 1 for k in links]} moved beyond "
                                      f"{[round(self.channel.thr[k], 2) for k in links]} dB", snr)
             log.info("channel drift on links %s (SNR now %s): round %s", [k + 1 for k in links], snr, how)
-            self.channel.reset()  # its next reference: the level the links are at now
+            with self._lock:
+                self.channel.reset()  # its next reference: the level the links are at now
             self.save()
         if dom is DriftState.DRIFTED:
             votes = self.domain.votes or {}
             how = self.sched.request(Trigger.DOMAIN, now, "health beyond the reference: "
                                      + ", ".join(k for k, v in votes.items() if v))
             log.info("domain drift (%s): round %s", votes, how)
-            self.domain.reset()
+            with self._lock:
+                self.domain.reset()
             self.save()
         if self.st["version"] == 0 or self.state not in ("committed", "failed"):
             return None
@@ -473,14 +475,24 @@ class AdapterCore:
         trig = Trigger(req["trigger"])
         if trig is Trigger.CHANNEL:
             est = self.target_snr_estimate()
-            snr = [e if e is not None and math.isfinite(e) else est[k] for k, e in enumerate(req.get("snr_db") or est)]
+            with self._lock:  # the links' level now (a request queued behind a round may be older)
+                cur = self.channel.current() if self.channel.calibrated else [None] * self.K
+            asked = req.get("snr_db") or est
+            snr = [c if c is not None else (e if e is not None and math.isfinite(e) else est[k])
+                   for k, (c, e) in enumerate(zip(cur, asked))]
             cr = self.cr_policy.choose(snr, self.live_cr(), self.cfg.cr)
             step = "kd" if cr == self.live_cr() else "dasein"
             r = self.sched.open(trig, now, req["reason"], self._round_inputs(snr, "drift detector", self.store.num_complete,
                                                                             step, cr))
             self.set_state("training", error=None)
         else:
-            self.store.clear()
+            try:
+                self.store.clear()
+            except StoreWriteError as exc:  # the collection cannot restart: the round fails (and is asked again)
+                r = self.sched.open(trig, now, req["reason"], {"n_target": None, "step": "dasein"})
+                r["attempt"] = int(req.get("attempt", 1))
+                self.fail_training(f"offer store not cleared: {exc}"[:200])
+                return r
             win = self.clock()
             r = self.sched.open(trig, now, req["reason"], {"n_target": None, "step": "dasein"})
             self.set_state("collecting", collect_for=Trigger.DOMAIN.value, error=None,

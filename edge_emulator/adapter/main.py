@@ -111,6 +111,16 @@ def rollout_query_handler(core, ks: KeySpace):
     return on_query
 
 
+def _poll(core, now: float, rejects) -> dict | None:
+    """:meth:`.core.AdapterCore.poll_rounds`; a bug there is logged and counted, never the end of the service."""
+    try:
+        return core.poll_rounds(now)
+    except Exception as exc:  # noqa: BLE001
+        if rejects.inc(f"round_error:{type(exc).__name__}") == 1:
+            log.exception("starting a round failed: %s", exc)
+        return None
+
+
 def run_adapter(o: AdapterOptions) -> dict[str, Any]:
     from ..checkpoint import load_checkpoint
     from .core import AdapterCore
@@ -201,7 +211,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
         while not rt.stop.is_set():
             now = time.time()
             state = core.state
-            if "thread" not in train_box and core.poll_rounds(now) is not None:
+            if "thread" not in train_box and _poll(core, now, rt.rejects) is not None:
                 state = core.state  # a channel round trains at once; a domain round collects first
             if state in ("collecting", "training") and "thread" not in train_box and (
                     core.ready() if state == "collecting" else core.sched.open_round is not None):
