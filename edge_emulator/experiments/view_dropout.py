@@ -137,8 +137,9 @@ def run_view_dropout(*, data, out: Path, task: str = "photo->art_painting", rate
         raise ConfigError("the view-dropout experiment reports a held-out source split: set --val-fraction > 0")
     out = Path(out)
     store = ResultStore(out)
-    from ..pipeline import open_dataset
+    from ..pipeline import configure_torch, open_dataset
 
+    configure_torch()  # EDGE_EMU_THREADS, as every experiment
     (src_d, tgt_d), = parse_tasks([task], open_dataset(data).domains)
     folder, sets, weights_id = load_domains(data, [src_d, tgt_d], backbone=backbone, weights=weights,
                                             cache_dir=cache_dir, max_per_class=max_per_class,
