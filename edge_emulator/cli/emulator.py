@@ -12,7 +12,7 @@ from ..config import SERVICE_BATCH_SIZE
 from ._app import app, console, err_console, friendly, print_table, setup_logging
 from .dashboard import DEFAULT_DASHBOARD_PORT, DashboardHostOpt, DashboardPortOpt, up_dashboard
 from .options import (DEFAULT_ADAPT_AFTER, DEFAULT_BACKBONE, DEFAULT_SNR_SOURCE, DEFAULT_SOURCE_EPOCHS,
-                      DEFAULT_WEIGHTS, AdaptAfterOpt, AdaptEpochsOpt,
+                      DEFAULT_VIEW_DROPOUT, DEFAULT_WEIGHTS, ViewDropoutOpt, AdaptAfterOpt, AdaptEpochsOpt,
                       BackboneOpt, DataOpt, FinetuneEpochsOpt, KOpt, LinkSnrOpt, Peer, Process,
                       SnrSourceOpt, SnrTargetOpt, SourceEpochsOpt, StateFileOpt, SystemOpt, VerboseOpt, WeightsOpt,
                       takes)
@@ -213,6 +213,7 @@ def adapter(
     finetune_epochs: FinetuneEpochsOpt = None,
     batch_size: int = typer.Option(SERVICE_BATCH_SIZE, "--batch-size", help="n_b of the service's DASEIN (it adapts on tens of samples: 16, not the dsan preset's 32)"),
     seed: int = typer.Option(0, "--seed"),
+    view_dropout: ViewDropoutOpt = DEFAULT_VIEW_DROPOUT,
     margin: Optional[float] = typer.Option(None, "--margin", help="Commit the switch this many seconds ahead of the devices (plus their measured clock lead); default: 4 x the transport p90 the server measures, at least 0.1 s, 0.5 s until measured"),
     ack_timeout: float = typer.Option(60.0, "--ack-timeout", help="Fail a rollout that a party does not acknowledge within this many seconds"),
     fps: Optional[float] = typer.Option(None, "--fps", help=CLOCK_FPS_HELP),
@@ -235,6 +236,7 @@ def adapter(
     from ..adapter.main import AdapterOptions, run_adapter
     from ..checkpoint import read_config
     from ..config import ConfigError, parse_snr
+    from ..models.view_dropout import check_rate
 
     _clock(fps, t0)
     if adapt_after < 1:
@@ -254,13 +256,14 @@ def adapter(
                       restore_above_db=cr_restore_above)
     drift_cfg.validate()
     policy.validate()
+    check_rate(view_dropout)
     _setup("adapter", "0", proc, peer)  # the network exposure is refused before the checkpoint is read
     k = int(read_config(checkpoint)["system"]["num_devices"])
     snr_t = parse_snr(snr_target, k) if snr_target else None
     run_adapter(AdapterOptions(checkpoint=checkpoint, connect=list(peer.connect or []), state_dir=state_dir,
                                system=proc.system, key=peer.key, key_file=peer.key_file, adapt_after=adapt_after,
                                snr_target=snr_t, epochs=adapt_epochs, finetune_epochs=finetune_epochs,
-                               batch_size=batch_size, seed=seed, margin_s=margin, parent_pid=proc.parent_pid,
+                               batch_size=batch_size, seed=seed, view_dropout=view_dropout, margin_s=margin, parent_pid=proc.parent_pid,
                                stats=peer.stats, insecure_dev_key=peer.insecure_dev_key, data=data,
                                fsync=not no_fsync, fps=fps, t0=t0, frame_window_s=frame_window,
                                ack_timeout_s=ack_timeout, drift=drift_cfg, cr_policy=policy))
@@ -337,6 +340,7 @@ def up(
     replay_procs: Optional[int] = typer.Option(None, "--replay-procs", help="With --replay: processes hosting the K devices (default: one per 32)"),
     scenario: Optional[str] = typer.Option(None, "--scenario", help=SCENARIO_HELP),
     seed: int = typer.Option(0, "--seed"),
+    view_dropout: ViewDropoutOpt = DEFAULT_VIEW_DROPOUT,
     verbose: VerboseOpt = False,
 ) -> None:
     """Start router, server, adaptation service and K devices; stream, adapt, redeploy live; report.
@@ -350,7 +354,7 @@ def up(
                      source_epochs=source_epochs, snr_source=snr_source, max_per_class=max_per_class,
                      builtin_per_class=builtin_per_class, adapt_epochs=adapt_epochs, finetune_epochs=finetune_epochs,
                      deadline_ms=deadline_ms, port=port, system=system, live=live, seed=seed, verbose=verbose,
-                     replay=replay, replay_procs=replay_procs, scenario=scenario)
+                     replay=replay, replay_procs=replay_procs, view_dropout=view_dropout, scenario=scenario)
     opts = scenario_options(opts, _explicit(ctx, SCENARIO_FIELDS))
     check_options(opts)  # before the dashboard and any training
     say = lambda s: console.print(s, highlight=False)  # noqa: E731
