@@ -184,7 +184,9 @@ def fmt_pm(values: Sequence[float]) -> str:
 def command_line() -> str:
     import shlex
 
-    return " ".join(shlex.quote(a) for a in ["edge-emu", *sys.argv[1:]]) if sys.argv and "edge-emu" in sys.argv[0] else " ".join(sys.argv)
+    prog = sys.argv[0] if sys.argv else ""
+    ours = "edge-emu" in prog or prog.replace("\\", "/").endswith("edge_emulator/__main__.py")  # python -m edge_emulator
+    return " ".join(shlex.quote(a) for a in ["edge-emu", *sys.argv[1:]]) if ours else " ".join(sys.argv)
 
 
 def log_line(out: Path, text: str) -> None:

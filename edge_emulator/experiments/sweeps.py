@@ -20,7 +20,7 @@ from ..channels.link import is_fading, link_overrides, link_record
 from ..config import ConfigError, write_json
 from ..metrics import confusion_matrix, plot_confusion
 from ..progress import progress_bar
-from .common import (ResultStore, accuracy_at, command_line, distil, fit, load_domains, log_line, machine_info,
+from .common import (ResultStore, accuracy_at, command_line, distil, fit, fmt_pm, load_domains, log_line, machine_info,
                      mean_std, received_features, system_config, thin_history)
 from .table import parse_tasks
 
@@ -188,7 +188,7 @@ def summarize_snr_sweep(out, *, src, tgt, classes, sets, seeds, crs, snrs, ideal
                  "settings": settings, "curves": {}}
     panels = {}
     md = [f"# Accuracy vs target SNR, {src}→{tgt} ({channel}, source SNR {settings['snr_db_source']:g} dB, "
-          f"E = {settings['epochs']}, E_f = {settings['finetune_epochs']}, mean over {seeds} seed(s))", "",
+          f"E = {settings['epochs']}, E_f = {settings['finetune_epochs']}, mean ± std over {seeds} seed(s))", "",
           f"Command: `{res['command']}`  ",
           f"Machine: {res['machine']['cpu']} ({res['machine']['cores']} cores, {res['machine'].get('threads', '?')} torch thread(s)), GPU: {'yes' if res['machine']['gpu'] else 'no'}", ""]
     ideal = {}
@@ -220,7 +220,7 @@ def summarize_snr_sweep(out, *, src, tgt, classes, sets, seeds, crs, snrs, ideal
         cols = list(table)
         md += [f"## CR = {cr:g}", "", "| target SNR (dB) | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
         for v in snrs:
-            cells = [f"{100 * mean_std(table[m][v])[0]:.2f}" if table[m].get(v) else "–" for m in cols]
+            cells = [fmt_pm(table[m][v]) if table[m].get(v) else "–" for m in cols]
             md.append(f"| {v:g} | " + " | ".join(cells) + " |")
         md.append("")
         # DASEIN curves at the harshest SNR tried (like the paper's Fig. trend b), seed 0
