@@ -1,6 +1,8 @@
 """``up --scenario`` end to end (issue 11, section 3): real processes, real Zenoh on 127.0.0.1
-(multicast scouting off), replayed devices on the built-in data, a 50 s timeline: link 2 steps
-from 20 to -15 dB, the stream switches from render to clutter, device 3 is killed and restarted.
+(multicast scouting off), replayed devices on the built-in data, a 70 s timeline: device 3 is
+killed and restarted, link 2 steps from 20 to -15 dB, the stream switches from render to clutter.
+The restart comes first: a process that starts on a loaded machine takes tens of seconds (imports,
+the checkpoint, the feature cache), and the run leaves it 56 s to be back.
 
 Checked from the report: the windows (each with frames and the version live), every event fired,
 the server's SNR estimate of the faded link dropped while the others stayed, the stream's domain
@@ -25,26 +27,26 @@ description = "test timeline"
 [run]
 devices = 4
 target = "render"
-duration = 50
+duration = 70
 link_snr = "20"
 window = 10
 [[events]]
-at = 6
+at = 8
+kind = "device_down"
+device = 3
+[[events]]
+at = 14
+kind = "device_up"
+device = 3
+[[events]]
+at = 20
 kind = "snr"
 link = 2
 to = -15
 [[events]]
-at = 18
+at = 30
 kind = "domain"
 domain = "clutter"
-[[events]]
-at = 22
-kind = "device_down"
-device = 3
-[[events]]
-at = 28
-kind = "device_up"
-device = 3
 """
 
 
@@ -76,16 +78,16 @@ def test_up_scenario_end_to_end(ckpt, builtin_small, tmp_path):
     # the run took the scenario's [run] table; device 3 (index 2) alone in its process
     assert r["devices"] == 4 and r["link_snr_db"] == [20.0] * 4 and r["device_processes"] == 2
     # every event fired, in order, at (or after) its time
-    assert [(e["kind"], e["at"]) for e in sc["events"]] == [("snr", 6.0), ("domain", 18.0), ("device_down", 22.0),
-                                                             ("device_up", 28.0)]
+    assert [(e["kind"], e["at"]) for e in sc["events"]] == [("device_down", 8.0), ("device_up", 14.0), ("snr", 20.0),
+                                                             ("domain", 30.0)]
     assert all(e["t"] >= e["at"] for e in sc["events"]) and not sc["not_fired"]
-    # windows: 5 of 10 s, each with frames and the version live in it
+    # windows: 7 of 10 s, each with frames and the version live in it
     w = sc["windows"]
-    assert [x["t0"] for x in w] == [0, 10, 20, 30, 40]
+    assert [x["t0"] for x in w] == [0, 10, 20, 30, 40, 50, 60]
     assert all(x["frames"] > 0 and x["accuracy"] is not None and x["version"] is not None for x in w), w
-    assert [x["domain"] for x in w] == ["render", "render", "clutter", "clutter", "clutter"]
+    assert [x["domain"] for x in w] == ["render"] * 3 + ["clutter"] * 4
     # the faded link: the plan set it, the server's estimate followed; the others stayed high
-    late = [s for s in sc["samples"] if s["t"] >= 30 and s["snr_est"]]
+    late = [s for s in sc["samples"] if s["t"] >= 45 and s["snr_est"]]
     assert late, sc["samples"][-3:]
     assert all(s["snr_set"][1] == pytest.approx(-15) and s["snr_set"][0] == pytest.approx(20) for s in late)
     assert max(s["snr_est"][1] for s in late) < 0, [s["snr_est"] for s in late]
@@ -97,8 +99,8 @@ def test_up_scenario_end_to_end(ckpt, builtin_small, tmp_path):
         assert st["domain"] == "clutter", (k, st["domain"])
     # device 3 died and came back: its views stopped, then reached the server again
     (o,) = sc["device_outages"]
-    assert o["device"] == 3 and o["views_stopped_at"] is not None and o["views_stopped_at"] >= 21.0
-    assert o["views_back_at"] is not None and o["views_back_at"] >= 28.0, o
+    assert o["device"] == 3 and o["views_stopped_at"] is not None and o["views_stopped_at"] >= 7.0
+    assert o["views_back_at"] is not None and o["views_back_at"] >= 14.0, o
     assert o["frames_without_it"] > 0
     assert (out / "stats" / "device-2.inc1.json").is_file()  # the dead incarnation's stats are kept
     assert not r["crashed"], r["crashed"]

@@ -53,11 +53,21 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
                  f"{src_snr_s}{held}.")
     who = (f"{K} replayed devices ({r['device_processes']} processes)" if r.get("replay") else
            f"{K} camera processes")
-    lines.append(f"2. {who} streamed '{tgt}', a domain it was not trained on, over noisier links "
-                 f"({links} dB): {_pct(r.get('accuracy_before'))} correct before adaptation "
-                 f"(version 0, {v0['frames'] if v0 else 0} frames).")
-    gain = adaptation_gain_points(r)
-    if gain is None:
+    sc = r.get("scenario")
+    if sc:  # the stream and the links change over the run: the windows below say how it went
+        doms = [d["domain"] for d in (sc.get("link_plan") or {}).get("domains", [])] or [tgt]
+        lines.append(f"2. {who} streamed '{doms[0]}'" + "".join(f", then '{d}'" for d in doms[1:])
+                     + f" over links at {links} dB at first, on the timeline of scenario {sc['name']} (below).")
+        lines.append(f"3. {len(r.get('rounds') or [])} adaptation round(s), each from unlabeled frames only (below); "
+                     f"version {last['version'] if last else 0} was live at the end.")
+    else:
+        lines.append(f"2. {who} streamed '{tgt}', a domain it was not trained on, over noisier links "
+                     f"({links} dB): {_pct(r.get('accuracy_before'))} correct before adaptation "
+                     f"(version 0, {v0['frames'] if v0 else 0} frames).")
+    gain = None if sc else adaptation_gain_points(r)
+    if sc:
+        pass  # its rounds and windows follow
+    elif gain is None:
         lines.append(f"3. No new version was rolled out during the run (adaptation needs {r.get('adapt_after')} "
                      f"unlabeled frames; {r.get('target_samples') or 0} collected): see {r.get('report_path')} "
                      "and the adapter log.")

@@ -645,7 +645,7 @@ def _report(o: UpOptions, ckpt: Path, meta: dict, monitor, stats_dir: Path, K: i
         # the model version every party ended on (its last stats): the redeploy reached them all?
         "party_versions": {**{f"device/{k}": dev[k].get("version") for k in range(K)}, "server": server.get("version")},
         "source_domain": meta.get("source"),
-        "target_domain": dev[0].get("domain"),
+        "target_domain": o.target or dev[0].get("domain"),  # a scenario's: the stream's domain at t = 0
         "source_model": {k: m_source.get(k) for k in ("source_accuracy", "target_accuracy", "train_seconds")} if m_source else None,
         "crashed": crashed,
         "duplicate_predictions": summ["duplicate_predictions"],
