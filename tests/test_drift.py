@@ -85,6 +85,20 @@ def test_channel_detector_fires_on_a_held_settled_fade_of_one_link_only():
     assert det.current()[1] == pytest.approx(-15.0) and det.current()[0] == pytest.approx(5.0)
 
 
+def test_a_link_that_faded_while_the_round_trained_is_a_drift_of_the_new_version():
+    """The reference after a committed round is the SNR it trained at, not the level found live."""
+    rng = np.random.default_rng(2)
+    live = [[5.0 + rng.normal(0, 0.1), -15.0 + rng.normal(0, 0.1)] for _ in range(20)]
+    plain = ChannelDetector(2, DriftConfig(snr_hold_s=6.0))
+    st, _ = _feed(plain, live)
+    assert st is DriftState.STABLE and plain.ref[1] == pytest.approx(-15.0, abs=0.3)  # the old behaviour
+    after_round = ChannelDetector(2, DriftConfig(snr_hold_s=6.0))
+    after_round.reset([5.0, 5.0])  # the round trained with both links at 5 dB
+    st, _ = _feed(after_round, live)
+    assert st is DriftState.DRIFTED and after_round.drifted_links() == [1]
+    assert after_round.ref == [5.0, 5.0] and after_round.thr[1] == pytest.approx(3.0)
+
+
 def test_channel_detector_ignores_noise_and_one_spike():
     rng = np.random.default_rng(1)
     det = ChannelDetector(2, DriftConfig(snr_hold_s=3.0))

@@ -533,8 +533,9 @@ class AdapterCore:
             # the drift is still there (the detectors start again from the level the links are at now)
             self.sched.pending = {"trigger": r["trigger"], "t": now, "reason": f"retry of round {r['number']}",
                                   "snr_db": (r.get("inputs") or {}).get("snr_db"), "attempt": r.get("attempt", 1) + 1}
+        trained = (r.get("inputs") or {}).get("snr_db") if r is not None and outcome == "committed" else None
         with self._lock:
-            self.channel.reset()
+            self.channel.reset(trained)  # a committed round: its training SNRs are the reference
             self.domain.reset()
         if r is not None:
             if outcome == "committed" and self.sched.drop_superseded((r.get("inputs") or {}).get("snr_db"),

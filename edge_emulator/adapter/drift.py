@@ -119,8 +119,14 @@ class ChannelDetector:
         self.hold = HoldDetector(cfg.snr_hold_s)
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, trained_db: Sequence[float | None] | None = None) -> None:
+        """Start again. ``trained_db``: the SNRs the live version was trained at (its round's
+        inputs). They become the reference once the calibration estimates are in (which still set
+        the threshold from their spread), so a link that drifted *while* the round trained is a
+        drift of the new version too; without them the reference is the median of those estimates."""
         self.hold.reset()
+        trained = list(trained_db) if trained_db is not None else []
+        self._trained: list[float | None] = (trained + [None] * self.K)[:self.K]
         self._calib: list[list[float]] = [[] for _ in range(self.K)]
         self.ref: list[float | None] = [None] * self.K
         self.thr: list[float | None] = [None] * self.K
@@ -148,7 +154,9 @@ class ChannelDetector:
                 self._calib[k].append(float(e))
                 if len(self._calib[k]) >= c.snr_calib:
                     vals = self._calib[k]
-                    self.ref[k] = statistics.median(vals)
+                    trained = self._trained[k]
+                    self.ref[k] = float(trained) if trained is not None and math.isfinite(trained) \
+                        else statistics.median(vals)
                     self.thr[k] = max(c.snr_threshold_db, c.z * statistics.stdev(vals))
                 continue
             if abs(e - self.ref[k]) > self.thr[k]:
