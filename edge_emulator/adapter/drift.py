@@ -12,8 +12,9 @@ Both are label-free: no target label is read, every threshold is set from the va
 the signals in the *reference* of the version that is live (the rules below; docs/adapter.md).
 
 **Channel** (:class:`ChannelDetector`, fed with ``server/snr``): per link k the reference
-``ref_k`` is the median of the first ``calib`` estimates after a reset (a round committed, or the
-first version went live), ``sd_k`` their standard deviation. Link k is beyond when
+``ref_k`` is the SNR the live version was trained at on link k (the committed round's inputs),
+or, where that is unknown, the median of the first ``calib`` estimates after a reset; ``sd_k`` is
+the standard deviation of those ``calib`` estimates (no link is judged before they are in). Link k is beyond when
 ``|est_k - ref_k| > thr_k = max(threshold_db, z * sd_k)``. It drifts once some link has been
 beyond for ``hold_s`` seconds *and* its last ``settle`` estimates lie within ``settle_db`` of each
 other (the server's sliding window has turned over to the new level, so the round trains at the
