@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 import torch
 
-from edge_emulator.adapter.drift import (ChannelDetector, DomainDetector, DriftConfig, DriftState, HoldDetector,
-                                         health_votes)
+from edge_emulator.adapter.drift import (ChannelDetector, DomainDetector, DriftConfig, DriftState, FeatureMonitor,
+                                         HoldDetector, health_votes)
 from edge_emulator.adapter.rounds import CrPolicy, RoundScheduler, Trigger, accuracy_around, symbols_per_frame
 from edge_emulator.config import SystemConfig
 from edge_emulator.models import EdgeInferenceSystem
-from edge_emulator.server.health import HealthMonitor, median_bandwidth, mmd2_unbiased
+from edge_emulator.server.health import HealthMonitor
+from edge_emulator.twosample import median_bandwidth, mmd2_unbiased, permutation_test
 from edge_emulator.transport import RejectCounter, encode, pack_bundle
 
 KEY = bytes(range(32))
@@ -113,12 +114,12 @@ def test_channel_detector_ignores_noise_and_one_spike():
     assert noisy.thr[0] == pytest.approx(4.0 * np.std([0.0, 2.0, -2.0, 1.0, -1.0], ddof=1))
 
 
-def _health(conf=0.9, ent=0.3, kept=0.95, mmd=0.0, n=64, ref_n=64, version=1.0, **kw):
+def _health(conf=0.9, ent=0.3, kept=0.95, mmd_z=0.0, n=64, ref_n=64, version=1.0, **kw):
     h = {"version": version, "window": 64.0, "n": float(n), "ref_n": float(ref_n), "epsilon": 0.6,
          "confidence": conf, "confidence_sd": 0.1, "ref_confidence": 0.9, "ref_confidence_sd": 0.1,
          "entropy": ent, "entropy_sd": 0.2, "ref_entropy": 0.3, "ref_entropy_sd": 0.2,
          "kept": kept, "kept_sd": 0.2, "ref_kept": 0.95, "ref_kept_sd": 0.2,
-         "mmd": mmd, "mmd_null": 0.01, "mmd_null_sd": 0.005}
+         "mmd_z": mmd_z, "mmd_link": 0.0}
     h.update(kw)
     return h
 
@@ -128,20 +129,65 @@ def test_health_votes_thresholds_are_z_standard_errors_of_the_reference():
     assert health_votes(_health(conf=0.9 - 3.9 * se), 4.0)["confidence"] is False
     assert health_votes(_health(conf=0.9 - 4.1 * se), 4.0)["confidence"] is True
     assert health_votes(_health(conf=0.99), 4.0)["confidence"] is False  # better is never a drift
-    assert health_votes(_health(mmd=0.01 + 4.1 * 0.005), 4.0)["mmd"] is True
+    assert set(health_votes(_health(), 4.0)) == {"confidence", "entropy", "kept"}  # the server's MMD: shown, no vote
     assert health_votes(_health(n=10), 4.0) is None  # the window is not full yet
 
 
-def test_domain_detector_needs_two_votes_a_hold_and_a_quiet_channel():
+def test_domain_detector_needs_the_feature_test_or_two_prediction_votes_a_hold_and_a_quiet_channel():
     det = DomainDetector(DriftConfig(domain_hold_s=5.0))
-    bad = _health(conf=0.6, ent=1.0, kept=0.5, mmd=0.5)
-    one = _health(mmd=0.5)  # only the MMD: not enough
+    bad = _health(conf=0.6, ent=1.0, kept=0.5)
+    one = _health(conf=0.6)  # one prediction signal: not enough
     assert det.update(one, 1, 0.0) is DriftState.STABLE
     assert det.update(bad, 1, 1.0, channel_quiet=False) is DriftState.STABLE  # a link is moving: wait
     assert det.update(bad, 2, 2.0) is DriftState.STABLE  # health of another version than the live one
     assert det.update(bad, 1, 3.0) is DriftState.SUSPECT
     assert det.update(bad, 1, 8.0) is DriftState.DRIFTED
-    assert det.votes == {"confidence": True, "entropy": True, "kept": True, "mmd": True}
+    assert det.votes == {"confidence": True, "entropy": True, "kept": True}
+    # a confidently wrong model: the predictions look *better*, the cameras' features moved
+    hidden = DomainDetector(DriftConfig(domain_hold_s=5.0))
+    overconfident = _health(conf=0.97, ent=0.1, kept=0.99)
+    assert hidden.update(overconfident, 1, 0.0) is DriftState.STABLE
+    moved = {"mmd": 0.3, "p": 1 / 201, "n_ref": 80, "n": 64}
+    assert hidden.update_features(moved, 1.0) is DriftState.SUSPECT
+    assert hidden.update(overconfident, 1, 3.0, channel_quiet=False) is DriftState.SUSPECT  # features: no SNR gate
+    assert hidden.update_features(moved, 6.0) is DriftState.DRIFTED
+    assert hidden.to_json()["features"]["beyond"] is True
+    calm = DomainDetector(DriftConfig(domain_hold_s=0.0))
+    assert calm.update_features({"mmd": 0.0, "p": 0.4, "n_ref": 80, "n": 64}, 0.0) is DriftState.STABLE
+    assert calm.update_features(None, 1.0) is DriftState.STABLE  # not judged
+
+
+def test_permutation_test_matches_the_mmd_definition_and_holds_its_level():
+    rng = np.random.default_rng(5)
+    x, y = rng.normal(size=(30, 6)), rng.normal(size=(20, 6))
+    bw = median_bandwidth(x)
+    mmd, _ = permutation_test([x], [y], permutations=20, rng=rng, bandwidths=[bw])
+    assert mmd == pytest.approx(mmd2_unbiased(y, x, bw), rel=1e-9, abs=1e-12)  # the Gram form = the definition
+    # two blocks: the sum kernel's MMD is the sum of the blocks' MMDs
+    x2, y2 = rng.normal(size=(30, 3)) * 5, rng.normal(size=(20, 3)) * 5
+    two, _ = permutation_test([x, x2], [y, y2], permutations=20, rng=rng, bandwidths=[bw, 7.0])
+    assert two == pytest.approx(mmd2_unbiased(y, x, bw) + mmd2_unbiased(y2, x2, 7.0), rel=1e-9)
+    # under the null the p-value is (nearly) uniform: about alpha of the tests reject at alpha
+    ps = [permutation_test([rng.normal(size=(40, 4))], [rng.normal(size=(20, 4))], permutations=99, rng=rng)[1]
+          for _ in range(200)]
+    assert 0.0 <= np.mean(np.array(ps) < 0.1) <= 0.2 and 0.35 < np.mean(ps) < 0.65
+    # a shift: the smallest p-value the permutations allow
+    _, p = permutation_test([rng.normal(size=(40, 4))], [rng.normal(size=(20, 4)) + 1.5], permutations=99, rng=rng)
+    assert p == pytest.approx(1 / 100)
+
+
+def test_feature_monitor_judges_the_newest_window_against_the_training_samples():
+    rng = np.random.default_rng(6)
+    mon = FeatureMonitor(window=32, permutations=99, max_ref=64)
+    assert mon.test(rng.normal(size=(40, K, 8))) is None  # no reference yet
+    mon.set_reference(rng.normal(size=(200, K, 8)))
+    assert len(mon.ref) == 64 and len(mon.bandwidths) == K
+    assert mon.test(rng.normal(size=(20, K, 8))) is None  # not a window yet
+    same = mon.test(rng.normal(size=(50, K, 8)))
+    assert same["n"] == 32 and same["n_ref"] == 64 and same["p"] > 0.01
+    live = rng.normal(size=(40, K, 8))
+    live[:, 1] += 1.0  # one camera's scene changed
+    assert mon.test(live)["p"] == pytest.approx(1 / 100)
 
 
 # --------------------------------------------------------------------------- the scheduler
@@ -214,18 +260,48 @@ def test_health_monitor_captures_a_reference_per_version_then_slides():
     h.add(1, *batch(16, 0.9))
     s = h.snapshot()
     assert s["ref_n"] == 16 and s["n"] == 0 and s["ref_confidence"] == pytest.approx(0.9) and s["ref_kept"] == 1.0
-    assert s.get("mmd") is None and s["mmd_null"] is not None
+    assert s.get("mmd_z") is None and s["mmd_null_l0"] is not None
     h.add(1, *batch(16, 0.9))
     calm = h.snapshot()
     h.add(1, *batch(16, 0.5, shift=2.0))
     moved = h.snapshot()
     assert moved["confidence"] == pytest.approx(0.5) and moved["kept"] == 0.0
-    assert moved["mmd"] > calm["mmd"] + 10 * calm["mmd_null_sd"]
+    assert calm["mmd_z"] < 4.0 < 10.0 < moved["mmd_z"] and moved["mmd_link"] == 0.0
+    assert moved["mmd_l0"] > calm["mmd_l0"] + 10 * calm["mmd_null_sd_l0"]
     assert health_votes(moved, 4.0) is not None and sum(health_votes(moved, 4.0).values()) >= 3
     h.add(0, *batch(4, 0.1))  # stragglers of an older version: ignored
     assert h.snapshot()["confidence"] == pytest.approx(0.5)
     h.add(2, *batch(4, 0.9))  # a new version: a new reference
     assert h.snapshot()["version"] == 2 and h.snapshot()["ref_n"] == 4
+
+
+def test_per_link_mmd_sees_a_shift_that_one_noisy_link_hides_from_a_joint_kernel():
+    """Three links of 8 floats: link 1 at low SNR (noise 30x the signal power), the domain shift
+    in links 0 and 2 only. Per link, the shift stands far above the split-half null; over the
+    concatenation the noisy link sets the kernel's distances and the shift nearly vanishes."""
+    rng = np.random.default_rng(3)
+    n, a = 64, 8
+
+    def frames(shift):
+        z = rng.normal(size=(n, 3, a))
+        z[:, 0] += shift
+        z[:, 2] += shift
+        z[:, 1] = rng.normal(scale=np.sqrt(30.0), size=(n, a))
+        return z.reshape(n, -1)
+
+    h = HealthMonitor(window=n, num_links=3)
+    p = np.full((n, C), 1.0 / C)
+    h.add(1, p, frames(0.0))
+    h.add(1, p, frames(1.0))
+    s = h.snapshot()
+    assert s["mmd_z"] > 8.0 and s["mmd_link"] in (0.0, 2.0)
+    zl1 = (s["mmd_l1"] - s["mmd_null_l1"]) / s["mmd_null_sd_l1"]
+    assert zl1 < 4.0  # the noisy link alone shows nothing
+    ref, live = frames(0.0), frames(1.0)  # the joint kernel on fresh windows of the same two domains
+    bw = median_bandwidth(ref)
+    halves = [mmd2_unbiased(ref[i[:n // 2]], ref[i[n // 2:]], bw) for i in (rng.permutation(n) for _ in range(16))]
+    joint_z = (mmd2_unbiased(live, ref, bw) - np.mean(halves)) / np.std(halves)
+    assert joint_z < 4.0  # under the detector's threshold: the shift is hidden
 
 
 def test_server_reports_health_of_complete_frames_in_status():
@@ -366,7 +442,7 @@ def test_the_adaptation_service_runs_channel_domain_and_larger_cr_rounds_by_itse
         assert r2["trigger"] == "channel" and r2["inputs"]["snr_db"] == [5.0, -15.0, 5.0, 5.0]
         assert r2["inputs"]["step"] == "kd" and core.state == "training"
         # the health of a version about to be replaced is not judged while a round is open
-        core.on_health(_health(conf=0.4, ent=1.5, kept=0.2, mmd=1.0, version=1.0))
+        core.on_health(_health(conf=0.4, ent=1.5, kept=0.2, mmd_z=100.0, version=1.0))
         assert core.poll_rounds() is None and core.sched.pending is None
         new, hist = core.train()
         assert hist["implementation"].endswith("(KD only)")
@@ -377,7 +453,7 @@ def test_the_adaptation_service_runs_channel_domain_and_larger_cr_rounds_by_itse
         # version 2's health against its own reference, the channel calibrated again: a domain drift
         for _ in range(3):
             _snr(core, [5, -15, 5, 5])
-        core.on_health(_health(conf=0.4, ent=1.5, kept=0.2, mmd=1.0, version=2.0))
+        core.on_health(_health(conf=0.4, ent=1.5, kept=0.2, mmd_z=100.0, version=2.0))
         r3 = core.poll_rounds()
         assert r3["trigger"] == "domain" and core.state == "collecting" and core.store.num_complete == 0
         with pytest.raises(WireError) as e:  # an offer of a frame before the drift
@@ -418,6 +494,53 @@ def test_the_adaptation_service_runs_channel_domain_and_larger_cr_rounds_by_itse
         assert again.teacher is not system and again.teacher.cfg.a_out == 16
     finally:
         again.close()
+
+
+def test_the_service_keeps_collecting_and_its_feature_test_sees_a_domain_the_predictions_hide(tmp_path):
+    """With drift on, the devices are asked for offers in every state, the rolling store keeps the
+    newest samples, and a committed version's training samples are its feature reference (kept on
+    disk): a window of another distribution is a domain drift with no health report at all; a
+    window of the training distribution is not."""
+    from edge_emulator.adapter import core as core_mod
+    from edge_emulator.adapter.core import AdapterCore
+    from edge_emulator.cache import FeatureSet
+    from edge_emulator.emulator.common import FrameClock
+
+    system = make_system()
+    src = FeatureSet(torch.randn(20, K, A_IN), torch.arange(20) % C, "src", system.cfg.classes)
+    clock = FrameClock(fps=10.0, t0=time.time() - 100.0)
+    drift = DriftConfig(domain_hold_s=0.0, keep_samples=100)
+    kw = dict(key=KEY, rejects=RejectCounter(), adapt_after=40, clock=clock, drift=drift,
+              adapt_kw={"epochs": 1, "finetune_epochs": 1, "batch_size": 8})
+    core = AdapterCore(system, src, tmp_path / "state", **kw)
+    rng = np.random.default_rng(0)
+    start = clock.frame_at(time.time()) - 250
+    try:
+        _collect(core, range(start, start + 40), rng)
+        core.start_training()
+        assert core.wants_offers()  # while training too
+        v1, _ = _train_and_finish(core)
+        assert core.wants_offers() and core.state == "committed"
+        assert core.features.ref is not None and len(core.features.ref) == 40
+        _collect(core, range(start + 40, start + 150), rng)  # the same place: 150 offered, 100 kept
+        assert core.store.num_complete == 100 and core.store.counters()["evicted_oldest"] == 50
+        t = time.time()
+        res = core.check_features(t)
+        assert res is not None and res["p"] > drift.feature_alpha and core.domain.state is DriftState.STABLE
+        assert core.check_features(t + 0.1) is None  # at most once a second
+        _collect(core, range(start + 150, start + 214), rng, shift=1.0)  # the scene changed
+        assert core.poll_rounds(t + 2.0)["trigger"] == "domain"  # no health report was needed
+        assert "cameras' features" in core.st["rounds"][-1]["reason"]
+        assert core.state == "collecting" and core.store.num_complete == 0
+        assert core.check_features(t + 4.0) is None  # not judged while the domain round collects
+    finally:
+        core.close()
+    again = AdapterCore(system, src, tmp_path / "state", **kw)  # the reference survives a restart
+    try:
+        assert again.features.ref is not None and len(again.features.ref) == 40
+    finally:
+        again.close()
+    assert core_mod.REFERENCE_MAX >= 40
 
 
 def test_a_failed_drift_round_is_tried_again_a_bounded_number_of_times(tmp_path):

@@ -573,6 +573,31 @@ def test_store_bounds_incomplete_frames_and_samples(tmp_path):
     s2.close()
 
 
+def test_a_rolling_store_keeps_the_newest_samples_on_disk_and_across_a_restart(tmp_path):
+    """The continuous collection: a new sample beyond ``max_samples`` pushes the oldest out (rows
+    deleted); a reopened store with a smaller cap drops its oldest too; newest windows read back."""
+    from edge_emulator.adapter.store import OfferStore
+
+    p = tmp_path / "offers.db"
+    s = OfferStore(p, 2, 8, max_samples=4, rolling=True)
+    for fr in range(10):
+        f = np.full(8, fr, np.float32)
+        assert s.add(fr, 0, f) and s.add(fr, 1, f)
+    assert s.num_complete == 4 and s.counters()["evicted_oldest"] == 6 and s.records == 8
+    x, frames = s.samples()
+    assert frames == [6, 7, 8, 9] and x[:, 0, 0].tolist() == [6.0, 7.0, 8.0, 9.0]
+    assert s.samples(2, newest=True)[1] == [8, 9] and s.samples(2)[1] == [6, 7]
+    s.close()
+    db = sqlite3.connect(p)
+    assert db.execute("SELECT count(*) FROM offers").fetchone()[0] == 8
+    db.close()
+    s2 = OfferStore(p, 2, 8, max_samples=2, rolling=True)
+    assert s2.samples()[1] == [8, 9] and s2.records == 4
+    s2.close()
+    with pytest.raises(ValueError):
+        OfferStore(tmp_path / "x.db", 2, 8, rolling=True)  # a rolling store needs its cap
+
+
 def offer(frame: int, k: int, version: int = 0) -> bytes:
     return encode("offer", frame=frame, device=k, version=version, f=np.ones(A_IN, np.float16), t=time.time())
 

@@ -73,7 +73,7 @@ from ..transport.weights import commit_signature
 from ..emulator.versioning import base_digest
 from ..models import EdgeInferenceSystem
 from ..transport import WireError, decode, device_party, encode, pack_bundle
-from .drift import ChannelDetector, DomainDetector, DriftConfig, DriftState
+from .drift import ChannelDetector, DomainDetector, DriftConfig, DriftState, FeatureMonitor
 from .rounds import CrPolicy, RoundScheduler, Trigger, symbols_per_frame
 from .store import LEGACY_FILE, OFFERS_FILE, OfferStore, StoreFull, StoreWriteError
 
@@ -87,6 +87,9 @@ MIN_MARGIN_S = 0.1  # never less (scheduling jitter of the parties' processes)
 PROPAGATION_SAFETY = 4.0  # x the measured transport p90
 SNR_RANGE_DB = (-20.0, 40.0)  # an SNR estimate is clamped into this range
 SNR_HISTORY = 15  # the step-2 SNR is the median of the last estimates per device (one spike is ignored)
+FEATURE_WINDOW = 64  # the newest complete samples the domain's feature test judges
+FEATURE_CHECK_S = 1.0  # how often the feature test runs
+REFERENCE_MAX = 256  # training samples kept as a version's feature reference
 ROUND_ATTEMPTS = 3  # a drift round that failed (training or rollout) is asked for again, this many tries in all
 
 
@@ -130,9 +133,14 @@ class AdapterCore:
         self.snr_target_cfg = snr_target
         self.adapt_kw = dict(adapt_kw or {})
         self.fsync = bool(fsync)
+        # continuous adaptation: off unless given (one round, as before); the process turns it on
+        self.drift = drift if drift is not None else DriftConfig(enabled=False)
+        # with drift detection on, the collection never stops: a rolling store of the newest samples
+        rolling = self.drift.enabled
+        cap = max_samples if max_samples is not None else (
+            max(self.drift.keep_samples, self.adapt_after) if rolling else 2 * self.adapt_after)
         self.store = OfferStore(self.state_dir / OFFERS_FILE, self.K, self.a_in, fsync=fsync,
-                                max_samples=2 * self.adapt_after if max_samples is None else max_samples,
-                                max_incomplete=max_incomplete)
+                                max_samples=cap, max_incomplete=max_incomplete, rolling=rolling)
         self.incomplete_max_age_s = float(incomplete_max_age_s)
         self._last_evict = 0.0
         legacy = self.state_dir / LEGACY_FILE
@@ -153,15 +161,17 @@ class AdapterCore:
         self.snr_est: list[float] | None = None
         self.snr_est_t = 0.0
         self.progress = 0.0
-        # continuous adaptation: off unless given (one round, as before); the process turns it on
-        self.drift = drift if drift is not None else DriftConfig(enabled=False)
         self.cr_policy = cr_policy if cr_policy is not None else CrPolicy(enabled=False)
         self.channel = ChannelDetector(self.K, self.drift)
         self.domain = DomainDetector(self.drift)
         self.health: dict | None = None  # the edge server's last health report
+        self.features = FeatureMonitor(window=FEATURE_WINDOW, seed=int(self.adapt_kw.get("seed") or 0))
+        self._last_feature_check = 0.0
+        self._round_x: np.ndarray | None = None  # the open round's training samples (the next reference)
         self.st = self._load_state()
         self.sched = RoundScheduler(self.st["rounds"], self.st.get("pending_round"))
         self.teacher = self._load_teacher(self.st["version"])
+        self.features.set_reference(self._load_reference(self.st["version"]))
 
     # -- persisted state ---------------------------------------------------------------------
     def _load_state(self) -> dict[str, Any]:
@@ -419,6 +429,31 @@ class AdapterCore:
         no_estimate = self.snr_est is None or all(math.isnan(e) for e in self.snr_est)
         return self.channel.state is DriftState.STABLE and (self.channel.calibrated or no_estimate)
 
+    def wants_offers(self) -> bool:
+        """Whether the devices should offer their features: while a round collects, and always
+        with drift detection on (the continuous collection: the rolling store keeps the newest
+        samples, the domain's feature test reads them, every round trains on them)."""
+        return self.state == "collecting" or self.drift.enabled
+
+    def check_features(self, now: float | None = None) -> dict | None:
+        """Run the domain's feature test (at most every ``FEATURE_CHECK_S``): the newest complete
+        samples against the live version's training samples. Not judged while a domain round is
+        open or pending (its fresh collection is on the way). Returns the test's record."""
+        now = time.time() if now is None else now
+        if not self.watching() or now - self._last_feature_check < FEATURE_CHECK_S:
+            return None
+        self._last_feature_check = now
+        r, p = self.sched.open_round, self.sched.pending
+        domain_round = (r is not None and r["trigger"] == Trigger.DOMAIN.value) or (
+            p is not None and p["trigger"] == Trigger.DOMAIN.value) or self.st.get("collect_for") == Trigger.DOMAIN.value
+        res = None
+        if not domain_round:
+            live, _ = self.store.samples(FEATURE_WINDOW, newest=True)
+            res = self.features.test(live)
+        with self._lock:
+            self.domain.update_features(res, now)
+        return res
+
     def watching(self) -> bool:
         """Whether the drift detectors run: enabled, and a version from a round is live."""
         return self.drift.enabled and self.st["version"] > 0
@@ -434,6 +469,7 @@ class AdapterCore:
         is open and the live version is settled (``committed``, or ``failed`` with a version live).
         Returns the round started, if any (the caller starts training for a channel round)."""
         now = time.time() if now is None else now
+        self.check_features(now)
         with self._lock:
             ch, dom = self.channel.state, self.domain.state
         if ch is DriftState.DRIFTED:
@@ -446,10 +482,12 @@ class AdapterCore:
                 self.channel.reset()  # its next reference: the level the links are at now
             self.save()
         if dom is DriftState.DRIFTED:
-            votes = self.domain.votes or {}
-            how = self.sched.request(Trigger.DOMAIN, now, "health beyond the reference: "
-                                     + ", ".join(k for k, v in votes.items() if v))
-            log.info("domain drift (%s): round %s", votes, how)
+            votes, feat = self.domain.votes or {}, self.domain.feature
+            why = [f"cameras' features (MMD {feat['mmd']:.4g}, p {feat['p']:.3g} against {feat['n_ref']} training "
+                   f"samples)"] if feat and feat["beyond"] else []
+            why += [k for k, v in votes.items() if v]
+            how = self.sched.request(Trigger.DOMAIN, now, "beyond the live version's reference: " + ", ".join(why))
+            log.info("domain drift (%s): round %s", ", ".join(why), how)
             with self._lock:
                 self.domain.reset()
             self.save()
@@ -567,6 +605,33 @@ class AdapterCore:
                 log.warning("teacher of version %d unreadable (%s): the checkpoint's system teaches", v, exc)
         return self.system
 
+    def _reference_path(self, v: int) -> Path:
+        return self.state_dir / "models" / f"reference-v{v}.npy"
+
+    def _load_reference(self, v: int) -> np.ndarray | None:
+        """The samples version ``v`` was trained on (its feature reference); None when unknown."""
+        p = self._reference_path(v)
+        if not v or not p.exists():
+            return None
+        try:
+            x = np.load(p, allow_pickle=False)
+            if x.ndim != 3 or x.shape[1:] != (self.K, self.a_in):
+                raise ValueError(f"shape {list(x.shape)}")
+            return x.astype(np.float32)
+        except Exception as exc:  # noqa: BLE001 - no reference: the feature test waits for the next round
+            log.warning("feature reference of version %d unreadable (%s): the domain's feature test waits", v, exc)
+            return None
+
+    def _save_reference(self, v: int, x: np.ndarray) -> None:
+        if len(x) > REFERENCE_MAX:
+            rng = np.random.default_rng([v, 2012])
+            x = x[np.sort(rng.choice(len(x), REFERENCE_MAX, replace=False))]
+        p = self._reference_path(v)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_name(p.name + ".tmp.npy")
+        np.save(tmp, np.ascontiguousarray(x, np.float16), allow_pickle=False)
+        os.replace(tmp, p)
+
     def _save_teacher(self, v: int, teacher: EdgeInferenceSystem) -> None:
         p = self._teacher_path(v)
         p.parent.mkdir(parents=True, exist_ok=True)
@@ -593,9 +658,11 @@ class AdapterCore:
         r = self.sched.open_round or {}
         inputs = r.get("inputs") or {}
         kd = inputs.get("step") == "kd"
-        x, frames = self.store.samples(None if r.get("trigger") == Trigger.CHANNEL.value else self.adapt_after)
+        # every complete sample in the store (with drift detection on, the newest ``keep_samples``)
+        x, frames = self.store.samples()
         if not frames:
             raise RuntimeError("no complete target sample in the store")
+        self._round_x = x
         if inputs.get("snr_db") is not None:
             snr, where = list(inputs["snr_db"]), inputs.get("snr_from", "round")
         else:
@@ -644,6 +711,9 @@ class AdapterCore:
         if teacher is not None:
             self._save_teacher(v, teacher)
             self._next_teacher = teacher
+        if self._round_x is not None:
+            self._save_reference(v, self._round_x)
+            self._round_x = None
         self.st["published"] = v
         r = self.sched.open_round
         self.st["rollouts"][v] = {"sha256": sha, "rollout_id": rollout_id, "trained_at": time.time(), "switch_frame": None,
@@ -695,6 +765,7 @@ class AdapterCore:
         teacher = getattr(self, "_next_teacher", None)
         self.teacher = teacher if teacher is not None else self._load_teacher(v)
         self._next_teacher = None
+        self.features.set_reference(self._load_reference(v))
         self.close_round("committed", switch_frame=r.get("switch_frame"), switched_at=switched_at,
                          redeploy_seconds=r["redeploy_seconds"], unconfirmed=list(unconfirmed or []))
 

@@ -22,20 +22,31 @@ SNR the link is at, not at a value on the way). ``threshold_db`` = 3 dB (a facto
 power) is a design choice, not from the paper (its accuracy-against-SNR curves, Sec. IV-C, change
 little above -5 dB and steeply below -10 dB).
 
-**Domain** (:class:`DomainDetector`, fed with the server's health, :mod:`edge_emulator.server.health`):
-four signals of the live window against the version's reference window (n_ref frames, n frames):
+**Domain** (:class:`DomainDetector`): two kinds of evidence.
 
-* confidence and kept share (a drop is bad), entropy (a rise is bad): beyond when the difference
-  of the means exceeds ``z * sqrt(sd_ref^2 / n_ref + sd^2 / n)`` (a two-sample z-test at z sigma);
-* the feature MMD^2: beyond when it exceeds ``mmd_null + z * mmd_null_sd``, the split-half null of
-  the reference (conservative: halves are smaller than a window).
+* *The cameras' features* (:class:`FeatureMonitor`, in the adaptation service, which keeps
+  collecting the devices' offers: the un-compressed backbone features, no label). The newest
+  ``feature_window`` (64) complete frames against the **samples the live version was trained on**
+  (its round's target features, at most ``max_ref`` of them): a kernel two-sample test with one
+  Gaussian kernel per camera (:func:`edge_emulator.twosample.permutation_test`, 200
+  permutations), beyond when its p-value is below ``feature_alpha`` (0.01). The features are taken
+  before the compressor and the link, so no SNR moves them; and the reference is what the model
+  learned from, so a stream that changed *while* a round trained is seen as soon as its version is
+  live. A model that is confidently wrong on the new domain cannot hide it: in the drift
+  scenario's second run (docs/results/) the model was *more* confident on cartoon than on its
+  art_painting reference, and no prediction signal moved.
+* *The predictions* (the server's health, :mod:`edge_emulator.server.health`): confidence and
+  kept share (a drop is bad), entropy (a rise is bad), the live window against the version's
+  reference window (n_ref frames, n frames): beyond when the difference of the means exceeds
+  ``z * sqrt(sd_ref^2 / n_ref + sd^2 / n)`` (a two-sample z-test at z sigma).
 
-The domain is beyond when at least ``min_votes`` (2) of the four are (one noisy signal is not
-enough: a design choice), for ``hold_s``, judged only while the window and the reference are full
-and of the live version, while no round is open or pending (the adapter's
-``_domain_may_judge``), and while the channel detector is STABLE: a fading link also lowers the
-confidence and moves the received features, and the channel round comes first (its version's
-fresh reference then judges the domain again).
+The domain is beyond when the feature test is, or when at least ``min_votes`` (2) of the three
+prediction signals are (one noisy signal is not enough: a design choice), for ``hold_s``. The
+feature test is judged whenever no domain round is open or pending. The prediction signals only
+while the window and the reference are full and of the live version, while no round is open or
+pending (the adapter's ``_domain_may_judge``), and while the channel detector is STABLE: a fading
+link also lowers the confidence, and the channel round comes first (its version's fresh reference
+then judges the predictions again).
 """
 
 from __future__ import annotations
@@ -46,6 +57,10 @@ from collections import deque
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any, Sequence
+
+import numpy as np
+
+from ..twosample import median_bandwidth, permutation_test
 
 
 class DriftState(str, Enum):
@@ -99,7 +114,9 @@ class DriftConfig:
     z: float = 4.0
     domain_hold_s: float = 10.0
     domain_release_s: float = 5.0
-    min_votes: int = 2
+    min_votes: int = 2  # of the three prediction signals (the feature test votes alone)
+    feature_alpha: float = 0.01  # the feature test's level (its p-value below it: beyond)
+    keep_samples: int = 1024  # the continuous collection keeps the newest this many samples
 
     def validate(self) -> None:
         from ..config import ConfigError
@@ -108,8 +125,10 @@ class DriftConfig:
             raise ConfigError("drift thresholds (--drift-snr-db, --drift-z) must be > 0")
         if not (self.snr_hold_s >= 0 and self.domain_hold_s >= 0 and self.domain_release_s >= 0):
             raise ConfigError("drift hold times must be >= 0 s")
-        if self.snr_calib < 2 or self.snr_settle < 1 or not 1 <= self.min_votes <= 4:
-            raise ConfigError("drift: calib >= 2 estimates, settle >= 1, 1 <= min votes <= 4")
+        if not 0 < self.feature_alpha < 1 or self.keep_samples < 8:
+            raise ConfigError("drift: 0 < --drift-alpha < 1, --keep-samples >= 8")
+        if self.snr_calib < 2 or self.snr_settle < 1 or not 1 <= self.min_votes <= 3:
+            raise ConfigError("drift: calib >= 2 estimates, settle >= 1, 1 <= min votes <= 3")
 
 
 class ChannelDetector:
@@ -178,13 +197,13 @@ class ChannelDetector:
         return {"state": self.state.value, "ref_db": self.ref, "threshold_db": self.thr, "last_db": self.last}
 
 
-SIGNALS = ("confidence", "entropy", "kept", "mmd")
+PREDICTION_SIGNALS = ("confidence", "entropy", "kept")
 
 
 def health_votes(h: dict[str, Any], z: float) -> dict[str, bool] | None:
-    """Which of the four health signals are beyond their thresholds (module docstring); None while
-    the reference or the window is not full."""
-    need = ("n", "ref_n", "window", "mmd", "mmd_null", "mmd_null_sd")
+    """Which of the three prediction signals are beyond their thresholds (module docstring); None
+    while the reference or the window is not full."""
+    need = ("n", "ref_n", "window")
     if any(not isinstance(h.get(k), (int, float)) for k in need) or h["n"] < h["window"] or h["ref_n"] < h["window"]:
         return None
     out = {}
@@ -196,17 +215,56 @@ def health_votes(h: dict[str, Any], z: float) -> dict[str, bool] | None:
             continue
         se = math.sqrt(sd_r ** 2 / h["ref_n"] + sd ** 2 / h["n"])
         out[name] = bool(sign * (x - r) > max(z * se, 1e-9))
-    out["mmd"] = bool(h["mmd"] > h["mmd_null"] + z * h["mmd_null_sd"])
     return out
 
 
+class FeatureMonitor:
+    """The cameras' features now against the live version's training samples (module docstring).
+
+    :meth:`set_reference` with the samples the live version learned from (``[n, K, a_in]``; None:
+    none known), :meth:`test` with the newest complete frames; returns the test's record or None."""
+
+    def __init__(self, window: int = 64, permutations: int = 200, max_ref: int = 256, seed: int = 0) -> None:
+        if window < 8 or permutations < 20 or max_ref < 8:
+            raise ValueError("feature test: window >= 8, permutations >= 20, max_ref >= 8")
+        self.window, self.permutations, self.max_ref = int(window), int(permutations), int(max_ref)
+        self._rng = np.random.default_rng([int(seed), 2012])
+        self.ref: np.ndarray | None = None
+        self.bandwidths: list[float] | None = None
+        self.last: dict[str, Any] | None = None
+
+    def set_reference(self, x: np.ndarray | None) -> None:
+        self.last = None
+        if x is None or len(x) < 8:
+            self.ref, self.bandwidths = None, None
+            return
+        x = np.asarray(x, np.float64)
+        if len(x) > self.max_ref:
+            x = x[np.sort(self._rng.choice(len(x), self.max_ref, replace=False))]
+        self.ref = x
+        self.bandwidths = [median_bandwidth(x[:, k]) for k in range(x.shape[1])]
+
+    def test(self, live: np.ndarray) -> dict[str, Any] | None:
+        """``live`` ``[m, K, a_in]``, the newest complete frames (at least ``window``, the last
+        ``window`` used): ``{mmd, p, n_ref, n}``; None without a reference or enough frames."""
+        if self.ref is None or len(live) < self.window or live.shape[1:] != self.ref.shape[1:]:
+            return None
+        y = np.asarray(live[-self.window:], np.float64)
+        K = self.ref.shape[1]
+        mmd, p = permutation_test([self.ref[:, k] for k in range(K)], [y[:, k] for k in range(K)],
+                                  permutations=self.permutations, rng=self._rng, bandwidths=self.bandwidths)
+        self.last = {"mmd": mmd, "p": p, "n_ref": len(self.ref), "n": len(y)}
+        return self.last
+
+
 class DomainDetector:
-    """Domain drift from the server's health of the live version (module docstring)."""
+    """Domain drift from the cameras' features and the server's health (module docstring)."""
 
     def __init__(self, cfg: DriftConfig) -> None:
         self.cfg = cfg
         self.hold = HoldDetector(cfg.domain_hold_s, cfg.domain_release_s)
-        self.votes: dict[str, bool] | None = None
+        self.votes: dict[str, bool] | None = None  # the prediction signals' (None: not judged)
+        self.feature: dict[str, Any] | None = None  # the last feature test judged (with its vote)
         self.version: int | None = None
 
     @property
@@ -216,16 +274,26 @@ class DomainDetector:
     def reset(self) -> None:
         self.hold.reset()
         self.votes = None
+        self.feature = None
+
+    def _beyond(self) -> bool:
+        f = bool(self.feature and self.feature["beyond"])
+        return f or sum(bool((self.votes or {}).get(s)) for s in PREDICTION_SIGNALS) >= self.cfg.min_votes
 
     def update(self, health: dict[str, Any], live_version: int, t: float, channel_quiet: bool = True) -> DriftState:
+        """A health report of the server; ``channel_quiet``: the predictions may be judged now."""
         v = health.get("version")
-        if v is None or int(v) != live_version:  # the server judges another version (a switch on its way)
-            self.votes = None
-            return self.hold.update(False, t) if self.state is not DriftState.DRIFTED else self.state
-        self.version = live_version
-        self.votes = health_votes(health, self.cfg.z)
-        beyond = bool(channel_quiet and self.votes is not None and sum(self.votes.values()) >= self.cfg.min_votes)
-        return self.hold.update(beyond, t)
+        if v is None or int(v) != live_version or not channel_quiet:
+            self.votes = None  # another version judged (a switch on its way), or a link is moving
+        else:
+            self.version = live_version
+            self.votes = health_votes(health, self.cfg.z)
+        return self.hold.update(self._beyond(), t)
+
+    def update_features(self, result: dict[str, Any] | None, t: float) -> DriftState:
+        """A feature test (:class:`FeatureMonitor`; None: not judged now)."""
+        self.feature = None if result is None else {**result, "beyond": bool(result["p"] < self.cfg.feature_alpha)}
+        return self.hold.update(self._beyond(), t)
 
     def to_json(self) -> dict[str, Any]:
-        return {"state": self.state.value, "votes": self.votes, "version": self.version}
+        return {"state": self.state.value, "votes": self.votes, "features": self.feature, "version": self.version}

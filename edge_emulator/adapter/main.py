@@ -196,7 +196,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
             r = core.sched.open_round
             what = f"round {r['number']} ({r['trigger']}): " if r else ""
             pub_status.put(encode("adapter_status", state=core.state, version=core.st["version"], t=time.time(),
-                                  progress=float(core.progress),
+                                  progress=float(core.progress), offers=core.wants_offers(),
                                   detail=f"{what}{core.store.num_complete}/{core.adapt_after} samples"))
 
         def publish_bundles(v: int) -> None:

@@ -35,8 +35,10 @@ devices' features are in: ``[K, a_in]``, in the order the samples completed.
 * **Bounds.** At most ``max_incomplete`` frames wait for their missing devices: beyond that the
   lowest incomplete frame is dropped (its rows deleted, counted in ``evicted_incomplete``), and
   :meth:`OfferStore.evict_incomplete_before` drops the ones that got too old. Once
-  ``max_samples`` samples are complete, offers of new frames are refused (:class:`StoreFull`).
-  So the store never holds more than ``(max_samples + max_incomplete) * K`` rows of
+  ``max_samples`` samples are complete, offers of new frames are refused (:class:`StoreFull`);
+  a *rolling* store (``rolling=True``, the adaptation service's continuous collection) instead
+  forgets its oldest complete sample whenever a new one completes beyond ``max_samples``
+  (counted in ``evicted_oldest``): it holds the most recent ones. So the store never holds more than ``(max_samples + max_incomplete) * K`` rows of
   ``2 * a_in`` bytes (plus SQLite's overhead).
 :meth:`OfferStore.import_legacy_log` reads the offer log of earlier versions (``offers.log``),
 skipping damaged records and resynchronising on the next valid one.
@@ -92,13 +94,17 @@ def row_crc(frame: int, device: int, blob: bytes) -> int:
 
 class OfferStore:
     def __init__(self, path: Path, num_devices: int, feature_dim: int, fsync: bool = True,
-                 readonly: bool = False, max_samples: int | None = None, max_incomplete: int = 1024) -> None:
+                 readonly: bool = False, max_samples: int | None = None, max_incomplete: int = 1024,
+                 rolling: bool = False) -> None:
         self.path = Path(path)
         self.K, self.a_in = int(num_devices), int(feature_dim)
         self.fsync = fsync
         self.readonly = readonly
         self.max_samples = None if max_samples is None else int(max_samples)
         self.max_incomplete = int(max_incomplete)
+        self.rolling = bool(rolling)
+        if self.rolling and self.max_samples is None:
+            raise ValueError("a rolling store needs max_samples")
         if self.max_incomplete < 1:
             raise ValueError(f"max_incomplete must be >= 1, got {max_incomplete}")
         self._lock = threading.Lock()
@@ -110,6 +116,7 @@ class OfferStore:
         self.write_errors = 0
         self.evicted_incomplete = 0
         self.refused_full = 0
+        self.evicted_oldest = 0
         self._incomplete: set[int] = set()
         self.rebuilt_from: Path | None = None
         self._conn: sqlite3.Connection | None = None
@@ -212,6 +219,8 @@ class OfferStore:
             self._index(frame, device)
         if len(self._incomplete) > self.max_incomplete:
             self._drop(sorted(self._incomplete)[:len(self._incomplete) - self.max_incomplete])
+        if self.rolling and len(self._complete) > self.max_samples and not self.readonly:
+            self._forget_oldest(len(self._complete) - self.max_samples)
         log.info("offer store %s: %d records, %d complete samples", self.path, self.records, len(self._complete))
 
     def _rebuild(self, seqs: list[int]) -> None:
@@ -308,7 +317,7 @@ class OfferStore:
             if have >> device & 1:
                 self.duplicates += 1
                 return False
-            if not have and self.max_samples is not None and len(self._complete) >= self.max_samples:
+            if not have and not self.rolling and self.max_samples is not None and len(self._complete) >= self.max_samples:
                 self.refused_full += 1
                 raise StoreFull(f"{len(self._complete)} samples collected (the cap): offer of new frame {frame} refused")
             row = (frame, device, blob, row_crc(frame, device, blob), time.time())
@@ -332,7 +341,24 @@ class OfferStore:
             new = self._index(frame, device)
             if len(self._incomplete) > self.max_incomplete:  # the lowest incomplete frames go
                 self._drop(sorted(self._incomplete)[:len(self._incomplete) - self.max_incomplete])
+            if self.rolling and len(self._complete) > self.max_samples:  # the oldest samples go
+                self._forget_oldest(len(self._complete) - self.max_samples)
             return new
+
+    def _forget_oldest(self, n: int) -> None:
+        """Forget the ``n`` oldest complete samples (rows and indices). Caller holds the lock. A
+        failed delete leaves the rows on disk (dropped from the index all the same, and again at
+        the next open if the cap still holds)."""
+        old, self._complete = self._complete[:n], self._complete[n:]
+        try:
+            for i in range(0, len(old), _CHUNK):
+                part = old[i:i + _CHUNK]
+                self._conn.execute(f"DELETE FROM offers WHERE frame IN ({','.join('?' * len(part))})", part)
+        except sqlite3.Error as exc:
+            log.warning("offer store %s: could not delete %d old samples: %s", self.path, len(old), exc)
+        for fr in old:
+            self.records -= bin(self._have.pop(fr, 0)).count("1")
+        self.evicted_oldest += len(old)
 
     def clear(self) -> int:
         """Forget every offer (rows and indices; the collection restarts: a domain drift); how many
@@ -367,13 +393,15 @@ class OfferStore:
         with self._lock:
             return len(self._complete)
 
-    def samples(self, limit: int | None = None) -> tuple[np.ndarray, list[int]]:
-        """Complete samples ``[N, K, a_in]`` float32 (in collection order) and their frame ids.
+    def samples(self, limit: int | None = None, newest: bool = False) -> tuple[np.ndarray, list[int]]:
+        """Complete samples ``[N, K, a_in]`` float32 (in collection order) and their frame ids:
+        the first ``limit`` (all when None), or the last ``limit`` when ``newest``.
 
         Rows are checksummed again as they are read; a frame with a row damaged since the store
         was opened is left out (and the row counted in ``corrupt_records``)."""
         with self._lock:
-            frames = list(self._complete if limit is None else self._complete[:limit])
+            frames = list(self._complete if limit is None else
+                          self._complete[-limit:] if newest else self._complete[:limit])
             got: dict[int, dict[int, np.ndarray]] = {}
             if self._conn is not None:
                 for i in range(0, len(frames), _CHUNK):
@@ -395,7 +423,7 @@ class OfferStore:
             return {"offers": self.records, "samples": len(self._complete), "duplicates": self.duplicates,
                     "corrupt_records": self.corrupt_records, "write_errors": self.write_errors,
                     "incomplete_frames": len(self._incomplete), "evicted_incomplete": self.evicted_incomplete,
-                    "refused_full": self.refused_full}
+                    "refused_full": self.refused_full, "evicted_oldest": self.evicted_oldest}
 
     # -- the log of earlier versions ----------------------------------------------------------
     def import_legacy_log(self, path: Path) -> dict[str, int]:

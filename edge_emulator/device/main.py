@@ -2,7 +2,8 @@
 
 Every device id k the process hosts (:class:`DeviceAgent`) publishes ``device/<k>/features``
 (every frame) and ``device/<k>/offer`` (every ``offer_every``-th frame while the adaptation
-service is collecting); subscribes to its rollout bundles ``rollout/*/device/<k>`` and the
+service asks for offers: its status's ``offers``, which with drift detection on is always; from
+an adapter that does not say, while it is collecting); subscribes to its rollout bundles ``rollout/*/device/<k>`` and the
 commits ``rollout/commit``; publishes its own status on ``status/device/<k>`` and declares
 ``alive/device/<k>``. It fetches the latest rollout when it starts and then polls for it every
 ``poll_s`` seconds (and at once when the adapter announces a committed version it does not run),
@@ -326,12 +327,12 @@ def stream_frames(session, ks: KeySpace, host: ProcessRuntime, agents: list[Devi
 
     The process-wide subscriptions (adapter status, liveliness) count their refusals in the
     first hosted device's status, so a camera process reports every refusal it made."""
-    adapter_state = {"state": None}
+    adapter_state: dict[str, Any] = {"state": None, "offers": None}
     rejects = agents[0].rt.rejects
 
     def on_adapter(sample) -> None:
         msg = decode(sample.payload, "adapter_status")
-        adapter_state["state"] = msg["state"]
+        adapter_state["state"], adapter_state["offers"] = msg["state"], msg.get("offers")
         for a in agents:
             if msg["state"] == "committed" and msg["version"] > a.core.vm.active:
                 a.poller.poke()  # the adapter is (back) on a version this device does not run: ask now
@@ -372,7 +373,8 @@ def stream_frames(session, ks: KeySpace, host: ProcessRuntime, agents: list[Devi
                 for a in agents:
                     a.counters["skipped"] += jump - nxt
                 nxt = jump
-            offers = adapter_state["state"] in (None, "idle", "collecting")
+            offers = adapter_state["offers"] if adapter_state["offers"] is not None else \
+                adapter_state["state"] in (None, "idle", "collecting")
             if plan is not None:
                 follow(plan.at(clock.time_of(nxt)), agents, source)
             for a in agents:

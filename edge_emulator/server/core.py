@@ -175,7 +175,7 @@ class ServerCore:
                                  state_path=state_path, shapes_for=lambda meta: self._decoder_shapes(shapes, meta),
                                  max_shapes=self._decoder_shapes(shapes, {"a_out": max(self.a_out, self.a_in)}))
         self._a_out: dict[int, int] = {0: self.a_out}  # version -> its a_out (from its decoder)
-        self.health = HealthMonitor(health_window, epsilon)
+        self.health = HealthMonitor(health_window, epsilon, num_links=self.K)
         self._np: dict[int, tuple] = {}
         self.snr = SnrEstimator(self.K, snr_window) if cfg.channel == "analog" else None
         self._cond = threading.Condition()

@@ -19,16 +19,27 @@ version). The bundles carry no reference: one taken on the parties' own stream n
 storage and no trust in the adapter's sample. The live window is the last ``window`` complete
 frames *after* the reference (disjoint from it, so the null statistics below are honest).
 
-**Feature MMD.** The squared maximum mean discrepancy between the live window's ``z_hat`` and
-the reference's, with a Gaussian kernel ``k(x, y) = exp(-||x - y||^2 / (2 s^2))``, ``s`` the
-median pairwise distance within the reference (the median heuristic), unbiased estimate
-(Gretton et al., "A Kernel Two-Sample Test", JMLR 13, 2012, eq. 3)::
+**Feature MMD, per link.** For each link k, the squared maximum mean discrepancy between the live
+window's received features of that link (``z_hat[:, k]``, ``a_out`` floats) and the reference's,
+with a Gaussian kernel ``k(x, y) = exp(-||x - y||^2 / (2 s_k^2))``, ``s_k`` the median pairwise
+distance within the reference's link k (the median heuristic), unbiased estimate (Gretton et
+al., "A Kernel Two-Sample Test", JMLR 13, 2012, eq. 3)::
 
     MMD^2_u = mean_{i!=j} k(x_i, x_j) + mean_{i!=j} k(y_i, y_j) - 2 mean_{i,j} k(x_i, y_j)
 
 Its null spread is measured on the reference alone: ``NULL_SPLITS`` random halvings of the
-reference, the MMD between the halves (``mmd_null``, ``mmd_null_sd``). Halves are smaller than a
-window, so this null is wider than the true one: a conservative threshold.
+reference, the MMD between the halves (``mmd_null_l<k>``, ``mmd_null_sd_l<k>``). Halves are
+smaller than a window, so this null is wider than the true one: a conservative threshold. The
+statistic the domain detector reads is ``mmd_z = max_k (MMD^2_k - null_k) / null_sd_k`` (and
+``mmd_link``, the k that attains it).
+
+*Why per link, not one MMD over the concatenated ``K * a_out`` floats:* the received features of
+a link at low SNR are mostly noise (at -15 dB, 30 times the signal power), and in a joint kernel
+that link's noise sets every distance and washes out the other links' shift. Measured offline
+(the drift scenario's photo source model, art_painting reference vs a cartoon window, links at
+5/-15/5/5 dB, 64 frames, 20 random windows; ``docs/adapter.md``): the joint statistic reached
+z 3.8 on average (under 4 in 60 % of the windows); the per-link maximum z 17.8 (at least 12.3),
+with the null windows (art_painting against art_painting) at most z 2.3.
 
 :meth:`HealthMonitor.snapshot` returns one flat dict of floats (the ``health`` field of
 ``server/snr`` and of the server's status, ``transport.SCHEMAS``; docs/protocol.md).
@@ -43,6 +54,8 @@ from typing import Any
 
 import numpy as np
 
+from ..twosample import median_bandwidth, mmd2_unbiased
+
 KD_EPSILON = 0.6  # the paper's KD mask threshold (AdaptConfig.epsilon)
 NULL_SPLITS = 16  # random halvings of the reference for the MMD's null spread
 
@@ -55,37 +68,19 @@ def frame_signals(probs: np.ndarray, epsilon: float = KD_EPSILON) -> np.ndarray:
     return np.stack([conf, ent, (conf > epsilon).astype(np.float64)], 1)
 
 
-def _sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    d = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
-    return np.maximum(d, 0.0)
-
-
-def median_bandwidth(x: np.ndarray) -> float:
-    """The median heuristic: the median pairwise distance of ``x`` (1.0 when degenerate)."""
-    d = _sq_dists(x, x)[np.triu_indices(len(x), 1)]
-    s = float(np.sqrt(np.median(d))) if d.size else 0.0
-    return s if s > 0 and math.isfinite(s) else 1.0
-
-
-def mmd2_unbiased(x: np.ndarray, y: np.ndarray, bandwidth: float) -> float:
-    """Unbiased MMD^2 between samples ``x`` [n, d] and ``y`` [m, d], Gaussian kernel (module doc)."""
-    n, m = len(x), len(y)
-    if n < 2 or m < 2:
-        return float("nan")
-    g = -1.0 / (2.0 * bandwidth * bandwidth)
-    kxx, kyy, kxy = np.exp(g * _sq_dists(x, x)), np.exp(g * _sq_dists(y, y)), np.exp(g * _sq_dists(x, y))
-    sxx = (kxx.sum() - np.trace(kxx)) / (n * (n - 1))
-    syy = (kyy.sum() - np.trace(kyy)) / (m * (m - 1))
-    return float(sxx + syy - 2.0 * kxy.mean())
-
-
 class HealthMonitor:
-    """Feed :meth:`add` with each decoded batch of one version; read :meth:`snapshot`. Thread-safe."""
+    """Feed :meth:`add` with each decoded batch of one version; read :meth:`snapshot`. Thread-safe.
 
-    def __init__(self, window: int = 64, epsilon: float = KD_EPSILON, seed: int = 0) -> None:
+    ``num_links``: K, the links whose received features the frames' ``z`` concatenates (the
+    per-link MMD, module docstring)."""
+
+    def __init__(self, window: int = 64, epsilon: float = KD_EPSILON, seed: int = 0, num_links: int = 1) -> None:
         if window < 8:
             raise ValueError(f"the health window must hold at least 8 frames, got {window}")
+        if num_links < 1:
+            raise ValueError(f"the health monitor needs at least one link, got {num_links}")
         self.window, self.epsilon = int(window), float(epsilon)
+        self.K = int(num_links)
         self.seed = int(seed)
         self._lock = threading.Lock()
         self.version: int | None = None
@@ -121,16 +116,35 @@ class HealthMonitor:
                     self._sig.append(s)
                     self._z.append(f)
 
+    def _links(self, z: np.ndarray) -> list[np.ndarray]:
+        """``[n, K * a]`` -> K arrays ``[n, a]`` (one per link)."""
+        return list(z.reshape(len(z), self.K, -1).transpose(1, 0, 2))
+
     def _capture(self) -> None:
         sig, z = np.stack(self._ref_sig), np.stack(self._ref_z)
-        bw = median_bandwidth(z)
         rng = np.random.default_rng([self.seed, 2012])
         half = len(z) // 2
-        nulls = []
-        for _ in range(NULL_SPLITS):
-            idx = rng.permutation(len(z))
-            nulls.append(mmd2_unbiased(z[idx[:half]], z[idx[half:2 * half]], bw))
-        self._ref = {"sig": sig, "z": z, "bw": bw, "null": float(np.mean(nulls)), "null_sd": float(np.std(nulls))}
+        splits = [rng.permutation(len(z)) for _ in range(NULL_SPLITS)]
+        links = []
+        for zk in self._links(z):
+            bw = median_bandwidth(zk)
+            nulls = [mmd2_unbiased(zk[i[:half]], zk[i[half:2 * half]], bw) for i in splits]
+            links.append({"z": zk, "bw": bw, "null": float(np.mean(nulls)), "null_sd": float(np.std(nulls))})
+        self._ref = {"sig": sig, "links": links}
+
+    @staticmethod
+    def _mmd_fields(ref_links: list[dict], live: list[np.ndarray]) -> dict[str, float]:
+        out: dict[str, float] = {}
+        best, best_k = -math.inf, -1
+        for k, (r, x) in enumerate(zip(ref_links, live)):
+            m = mmd2_unbiased(x, r["z"], r["bw"])
+            zk = (m - r["null"]) / max(r["null_sd"], 1e-12)
+            out[f"mmd_l{k}"] = m
+            if math.isfinite(zk) and zk > best:
+                best, best_k = zk, k
+        if best_k >= 0:
+            out.update(mmd_z=best, mmd_link=float(best_k))
+        return out
 
     def snapshot(self) -> dict[str, float | None]:
         """One flat dict (floats or None): the version, the reference's and the window's signals."""
@@ -144,13 +158,15 @@ class HealthMonitor:
                 for i, name in enumerate(names):
                     out[f"ref_{name}"] = float(ref["sig"][:, i].mean())
                     out[f"ref_{name}_sd"] = float(ref["sig"][:, i].std(ddof=1))
-                out.update(mmd_null=ref["null"], mmd_null_sd=ref["null_sd"], mmd_bandwidth=ref["bw"])
+                for k, r in enumerate(ref["links"]):
+                    out.update({f"mmd_null_l{k}": r["null"], f"mmd_null_sd_l{k}": r["null_sd"],
+                                f"mmd_bandwidth_l{k}": r["bw"]})
             if len(self._sig) >= 2:
                 sig = np.stack(self._sig)
                 for i, name in enumerate(names):
                     out[name] = float(sig[:, i].mean())
                     out[f"{name}_sd"] = float(sig[:, i].std(ddof=1))
                 z = np.stack(self._z) if ref is not None else None
-        if ref is not None and len(out) and out.get("n", 0) >= 2:
-            out["mmd"] = mmd2_unbiased(z, ref["z"], ref["bw"])
+        if ref is not None and out.get("n", 0) >= 2:
+            out.update(self._mmd_fields(ref["links"], self._links(z)))
         return {k: (v if v is None or math.isfinite(v) else None) for k, v in out.items()}

@@ -351,6 +351,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "t": float,
         "progress": Opt(float),
         "detail": Opt(str),
+        "offers": Opt(bool),  # whether the devices should offer their features (absent: while collecting)
     },
     # every process -> anyone, on status/<role>/<id>: its state (the rollout's acknowledgements)
     "status": {
