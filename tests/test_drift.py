@@ -543,6 +543,57 @@ def test_the_service_keeps_collecting_and_its_feature_test_sees_a_domain_the_pre
     assert core_mod.REFERENCE_MAX >= 40
 
 
+def test_a_data_round_comes_when_the_store_has_grown_and_a_fade_preempts_it(tmp_path):
+    """The live version learned from 10 samples; with 40 in (growth 4) a data round trains full
+    DASEIN on all of them; a channel request while it trains stops it at its next epoch (closed
+    as ``preempted``, the live version stays) and the channel round runs next; KD versions keep
+    their teacher's sample count, a data round's version its own."""
+    from edge_emulator.adapter.core import AdapterCore, RoundPreempted
+    from edge_emulator.cache import FeatureSet
+    from edge_emulator.emulator.common import FrameClock
+
+    system = make_system()
+    src = FeatureSet(torch.randn(20, K, A_IN), torch.arange(20) % C, "src", system.cfg.classes)
+    clock = FrameClock(fps=10.0, t0=time.time() - 100.0)
+    drift = DriftConfig(snr_hold_s=0.0, snr_calib=3, snr_settle=2, refresh_growth=4.0, keep_samples=100)
+    core = AdapterCore(system, src, tmp_path / "state", key=KEY, rejects=RejectCounter(), adapt_after=10, clock=clock,
+                       drift=drift, adapt_kw={"epochs": 2, "finetune_epochs": 1, "batch_size": 4})
+    rng = np.random.default_rng(0)
+    start = clock.frame_at(time.time()) - 200
+    try:
+        _collect(core, range(start, start + 10), rng)
+        core.start_training()
+        v1, _ = _train_and_finish(core)
+        assert core.live_learned() == 10 and not core.refresh_due()
+        _collect(core, range(start + 10, start + 39), rng)
+        assert not core.refresh_due()  # 39 < 4 x 10
+        _collect(core, range(start + 39, start + 40), rng)
+        for _ in range(3):
+            _snr(core, [5, 5, 5, 5])
+        r = core.poll_rounds()
+        assert r["trigger"] == "data" and r["inputs"]["step"] == "dasein" and r["inputs"]["n_target"] == 40
+        assert core.state == "training"
+        for _ in range(2):  # link 2 fades while the data round trains
+            _snr(core, [5, -15, 5, 5])
+        assert core.poll_rounds() is None and core.sched.pending["trigger"] == "channel"
+        with pytest.raises(RoundPreempted):
+            core.train()
+        core.preempt_training()
+        assert core.st["rounds"][-1]["outcome"] == "preempted" and core.st["version"] == v1
+        assert core.state == "committed" and core.sched.pending["trigger"] == "channel"
+        r = core.poll_rounds()
+        assert r["trigger"] == "channel" and r["inputs"]["step"] == "kd"
+        v2, _ = _train_and_finish(core)
+        assert core.live_learned() == 10  # a KD version: its teacher's samples
+        r = core.poll_rounds()  # the data round again, at the links' level now
+        assert r["trigger"] == "data" and r["inputs"]["snr_db"] == [5.0, -15.0, 5.0, 5.0]
+        v3, _ = _train_and_finish(core)
+        assert core.live_learned() == 40 and not core.refresh_due()
+        assert [x["trigger"] for x in core.st["rounds"]] == ["initial", "data", "channel", "data"]
+    finally:
+        core.close()
+
+
 def test_a_failed_drift_round_is_tried_again_a_bounded_number_of_times(tmp_path):
     from edge_emulator.adapter.core import ROUND_ATTEMPTS, AdapterCore
     from edge_emulator.cache import FeatureSet

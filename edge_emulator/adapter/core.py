@@ -93,6 +93,10 @@ REFERENCE_MAX = 256  # training samples kept as a version's feature reference
 ROUND_ATTEMPTS = 3  # a drift round that failed (training or rollout) is asked for again, this many tries in all
 
 
+class RoundPreempted(Exception):
+    """A data round's training stopped for a drift request (:meth:`AdapterCore.preempt_training`)."""
+
+
 def _party_file(party: str) -> str:
     return party.replace("/", "-") + ".bundle"
 
@@ -168,6 +172,7 @@ class AdapterCore:
         self.features = FeatureMonitor(window=FEATURE_WINDOW, seed=int(self.adapt_kw.get("seed") or 0))
         self._last_feature_check = 0.0
         self._round_x: np.ndarray | None = None  # the open round's training samples (the next reference)
+        self._preempt = threading.Event()  # set: the open data round's training stops at its next epoch
         self.st = self._load_state()
         self.sched = RoundScheduler(self.st["rounds"], self.st.get("pending_round"))
         self.teacher = self._load_teacher(self.st["version"])
@@ -188,12 +193,14 @@ class AdapterCore:
         st.setdefault("rounds", [])
         if st["state"] == "training":  # killed while training: train again from the stored samples
             r = st["rounds"][-1] if st["rounds"] and st["rounds"][-1].get("outcome") == "running" else None
-            if r is not None and r.get("trigger") == Trigger.CHANNEL.value and st["version"] > 0:
-                # a channel round: back to the live version, the round asked for again
+            if r is not None and r.get("trigger") in (Trigger.CHANNEL.value, Trigger.DATA.value) and st["version"] > 0:
+                # a channel round: back to the live version, the round asked for again (a data
+                # round is asked for again by its own rule)
                 r.update(outcome="interrupted", ended_at=time.time())
                 st["state"] = "committed"
-                st["pending_round"] = {"trigger": r["trigger"], "t": time.time(), "reason": "restarted mid-round",
-                                       "snr_db": (r.get("inputs") or {}).get("snr_db")}
+                if r["trigger"] == Trigger.CHANNEL.value:
+                    st["pending_round"] = {"trigger": r["trigger"], "t": time.time(), "reason": "restarted mid-round",
+                                           "snr_db": (r.get("inputs") or {}).get("snr_db")}
             else:
                 st["state"] = "collecting"
         st["rollouts"] = {int(v): r for v, r in st.get("rollouts", {}).items()}
@@ -491,6 +498,15 @@ class AdapterCore:
             with self._lock:
                 self.domain.reset()
             self.save()
+        if self.refresh_due():
+            n = self.store.num_complete
+            self.sched.request(Trigger.DATA, now, f"{n} samples collected, the live version learned from "
+                               f"{self.live_learned()}")
+            log.info("data round due: %d samples, the live version learned from %s", n, self.live_learned())
+        if self.sched.preempts() and self.state == "training" and not self._preempt.is_set():
+            log.info("the %s request preempts data round %d", self.sched.pending["trigger"],
+                     self.sched.open_round["number"])
+            self._preempt.set()
         if self.st["version"] == 0 or self.state not in ("committed", "failed"):
             return None
         req = self.sched.take()
@@ -507,20 +523,48 @@ class AdapterCore:
         v = self.st["version"]
         return float(self.st["rollouts"].get(v, {}).get("cr", self.cfg.cr)) if v else float(self.cfg.cr)
 
+    def _snr_now(self, asked: list | None) -> list[float]:
+        """Per link the level it is at now (the channel detector's recent estimates, once it is
+        calibrated), else ``asked`` (the request's SNRs, or those the live version trained at),
+        else the server's estimate."""
+        est = self.target_snr_estimate()
+        with self._lock:  # the links' level now (a request queued behind a round may be older)
+            cur = self.channel.current() if self.channel.calibrated else [None] * self.K
+        asked = asked or est
+        return [c if c is not None else (e if e is not None and math.isfinite(e) else est[k])
+                for k, (c, e) in enumerate(zip(cur, asked))]
+
+    def live_learned(self) -> int | None:
+        """How many target samples the live version's step 1 learned from (a KD round's version:
+        its teacher's); None when unknown."""
+        r = self.st["rollouts"].get(self.st["version"], {})
+        return r.get("n_learned", (r.get("history") or {}).get("n_target"))
+
+    def refresh_due(self) -> bool:
+        """A data round is due (:mod:`.rounds`): drift detection on, a version live and settled, no
+        round open or pending, and the store holds ``refresh_growth`` times the samples the live
+        version learned from (at most the store's cap) and ``adapt_after`` more than it."""
+        g, n_live = self.drift.refresh_growth, self.live_learned()
+        if not (self.watching() and g > 0 and self.state == "committed" and n_live):
+            return False
+        if self.sched.open_round is not None or self.sched.pending is not None:
+            return False
+        n = self.store.num_complete
+        return n >= min(self.store.max_samples or n, g * n_live) and n >= n_live + self.adapt_after
+
     def begin_round(self, req: dict, now: float) -> dict:
         """Open the round of a request: a channel round goes to ``training`` (KD, or full DASEIN
-        when the CR policy changes the CR), a domain round restarts the collection."""
+        when the CR policy changes the CR), a data round to ``training`` (full DASEIN on the
+        store), a domain round restarts the collection."""
         trig = Trigger(req["trigger"])
-        if trig is Trigger.CHANNEL:
-            est = self.target_snr_estimate()
-            with self._lock:  # the links' level now (a request queued behind a round may be older)
-                cur = self.channel.current() if self.channel.calibrated else [None] * self.K
-            asked = req.get("snr_db") or est
-            snr = [c if c is not None else (e if e is not None and math.isfinite(e) else est[k])
-                   for k, (c, e) in enumerate(zip(cur, asked))]
+        self._preempt.clear()
+        if trig in (Trigger.CHANNEL, Trigger.DATA):
+            live = self.st["rollouts"].get(self.st["version"], {})
+            snr = self._snr_now(req.get("snr_db") or (live.get("history") or {}).get("snr_target"))
             cr = self.cr_policy.choose(snr, self.live_cr(), self.cfg.cr)
-            step = "kd" if cr == self.live_cr() else "dasein"
-            r = self.sched.open(trig, now, req["reason"], self._round_inputs(snr, "drift detector", self.store.num_complete,
+            step = "kd" if trig is Trigger.CHANNEL and cr == self.live_cr() else "dasein"
+            where = "drift detector" if trig is Trigger.CHANNEL else "links now"
+            r = self.sched.open(trig, now, req["reason"], self._round_inputs(snr, where, self.store.num_complete,
                                                                             step, cr))
             self.set_state("training", error=None)
         else:
@@ -566,7 +610,7 @@ class AdapterCore:
         now = time.time() if now is None else now
         r = self.sched.close(outcome, now, **fields)
         self.st["collect_for"] = None
-        if r is not None and outcome == "failed" and r["trigger"] != Trigger.INITIAL.value \
+        if r is not None and outcome == "failed" and r["trigger"] not in (Trigger.INITIAL.value, Trigger.DATA.value) \
                 and r.get("attempt", 1) < ROUND_ATTEMPTS and self.sched.pending is None:
             # the drift is still there (the detectors start again from the level the links are at now)
             self.sched.pending = {"trigger": r["trigger"], "t": now, "reason": f"retry of round {r['number']}",
@@ -581,6 +625,13 @@ class AdapterCore:
                 log.info("pending channel round dropped: round %d trained at those SNRs", r["number"])
             log.info("round %d (%s) %s, version %s", r["number"], r["trigger"], outcome, r.get("version"))
         self.save()
+
+    def preempt_training(self) -> None:
+        """The open data round stopped for a drift request (:mod:`.rounds`): the live version stays."""
+        self._preempt.clear()
+        self._round_x = None
+        self.set_state("committed", error=None)
+        self.close_round("preempted")
 
     def fail_training(self, error: str) -> None:
         self.set_state("failed", error=error)
@@ -671,8 +722,12 @@ class AdapterCore:
         log.info("%s on %d target samples (frames %d..%d), target SNR %s (%s), CR %g",
                  "KD (step 2)" if kd else "DASEIN", len(frames), frames[0], frames[-1], snr, where, cr)
 
+        data_round = r.get("trigger") == Trigger.DATA.value
+
         def prog(stage, e, total):
             self.progress = e / max(total, 1)
+            if data_round and self._preempt.is_set():
+                raise RoundPreempted(f"round {r.get('number')} preempted by a drift request")
 
         xt = torch.from_numpy(x)
         if kd:
@@ -721,6 +776,8 @@ class AdapterCore:
                                   "round": r["number"] if r else None, "trigger": r["trigger"] if r else None,
                                   "kind": (r.get("inputs") or {}).get("step") if r else None,
                                   "symbols_per_frame": symbols_per_frame(new.cfg, new.cfg.a_out),
+                                  "n_learned": (self.live_learned() if r and (r.get("inputs") or {}).get("step") == "kd"
+                                                else hist.get("n_target")),
                                   "history": {k: hist[k] for k in ("seconds", "implementation", "snr_target",
                                                                    "snr_target_source", "n_target") if k in hist}}
         self.sched.update(version=v, trained_at=time.time(),

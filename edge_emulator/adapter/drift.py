@@ -117,6 +117,7 @@ class DriftConfig:
     min_votes: int = 2  # of the three prediction signals (the feature test votes alone)
     feature_alpha: float = 0.01  # the feature test's level (its p-value below it: beyond)
     keep_samples: int = 1024  # the continuous collection keeps the newest this many samples
+    refresh_growth: float = 4.0  # a data round once the store holds this many times the live version's samples (0: off)
 
     def validate(self) -> None:
         from ..config import ConfigError
@@ -127,6 +128,8 @@ class DriftConfig:
             raise ConfigError("drift hold times must be >= 0 s")
         if not 0 < self.feature_alpha < 1 or self.keep_samples < 8:
             raise ConfigError("drift: 0 < --drift-alpha < 1, --keep-samples >= 8")
+        if not (self.refresh_growth == 0 or self.refresh_growth > 1):
+            raise ConfigError(f"--refresh-growth must be 0 (off) or > 1, got {self.refresh_growth}")
         if self.snr_calib < 2 or self.snr_settle < 1 or not 1 <= self.min_votes <= 3:
             raise ConfigError("drift: calib >= 2 estimates, settle >= 1, 1 <= min votes <= 3")
 

@@ -123,7 +123,7 @@ def _poll(core, now: float, rejects) -> dict | None:
 
 def run_adapter(o: AdapterOptions) -> dict[str, Any]:
     from ..checkpoint import load_checkpoint
-    from .core import AdapterCore
+    from .core import AdapterCore, RoundPreempted
 
     ks = KeySpace(o.system)
     rt = ProcessRuntime("adapter", o.id, ks, parent_pid=o.parent_pid, stats_path=o.stats)
@@ -221,6 +221,9 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
                 def work() -> None:
                     try:
                         train_box["result"] = core.train()
+                    except RoundPreempted as exc:
+                        log.info("%s", exc)
+                        train_box["error"] = exc
                     except Exception as exc:  # noqa: BLE001
                         log.exception("adaptation failed")
                         train_box["error"] = exc
@@ -230,7 +233,10 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
             elif state == "training" and "thread" in train_box and not train_box["thread"].is_alive():
                 th = train_box.pop("thread")
                 th.join()
-                if "error" in train_box:
+                if isinstance(train_box.get("error"), RoundPreempted):
+                    train_box.pop("error")
+                    core.preempt_training()
+                elif "error" in train_box:
                     core.fail_training(str(train_box.pop("error")).splitlines()[0][:200])
                 else:
                     new, hist = train_box.pop("result")

@@ -13,7 +13,14 @@ the closed round already trained at (within the channel threshold) is dropped (`
 
 Triggers (:class:`Trigger`): ``initial`` (the first round), ``channel`` (step 2 only: KD at the
 new SNRs from the live version's teacher, seconds of work), ``domain`` (full DASEIN on features
-collected afresh from the drift on).
+collected afresh from the drift on), ``data`` (full DASEIN again once the continuous collection
+holds ``refresh_growth`` times the samples the live version's step 1 learned from: the system
+keeps learning the place; the adapter's ``refresh_due``).
+
+Priorities: ``domain`` > ``channel`` > ``data``. A request never replaces a pending one of higher
+priority, and a ``channel`` or ``domain`` request *preempts* an open ``data`` round that is still
+training (it is closed as ``preempted``, the live version stays, and the request runs next): a
+refinement never delays the answer to a fading link or a new scene.
 
 :class:`CrPolicy` is the paper's design insight of Sec. IV-C as a policy: "as the SNR drops to a
 very low value, e.g., -20 dB, finetuning should be combined with an increased CR", and "increasing
@@ -44,6 +51,10 @@ class Trigger(str, Enum):
     INITIAL = "initial"
     CHANNEL = "channel"
     DOMAIN = "domain"
+    DATA = "data"
+
+
+PRIORITY = {Trigger.DATA.value: 1, Trigger.CHANNEL.value: 2, Trigger.DOMAIN.value: 3, Trigger.INITIAL.value: 3}
 
 
 class RoundScheduler:
@@ -65,12 +76,18 @@ class RoundScheduler:
         req = {"trigger": Trigger(trigger).value, "t": float(t), "reason": reason,
                "snr_db": None if snr_db is None else [float(s) for s in snr_db]}
         if self.pending is not None:
-            if self.pending["trigger"] == Trigger.DOMAIN.value and req["trigger"] == Trigger.CHANNEL.value:
+            if PRIORITY[self.pending["trigger"]] > PRIORITY[req["trigger"]]:
                 return "merged"
             self.pending = req
             return "merged"
         self.pending = req
         return "queued" if self.open_round is not None else "ready"
+
+    def preempts(self) -> bool:
+        """Whether the pending request should stop the open round (a ``data`` round, module docstring)."""
+        r, p = self.open_round, self.pending
+        return (r is not None and p is not None and r["trigger"] == Trigger.DATA.value
+                and PRIORITY[p["trigger"]] > PRIORITY[Trigger.DATA.value])
 
     def take(self) -> dict | None:
         """The pending request, if no round is open (and it is removed)."""

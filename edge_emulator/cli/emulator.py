@@ -227,6 +227,7 @@ def adapter(
     drift_z: float = typer.Option(4.0, "--drift-z", help="Thresholds at z standard errors of the reference's signals"),
     drift_alpha: float = typer.Option(0.01, "--drift-alpha", help="Level of the domain's feature test (the cameras' features against the live version's training samples)"),
     keep_samples: int = typer.Option(1024, "--keep-samples", help="With --drift, the collection never stops: the newest this many samples are kept, and every round trains on them"),
+    refresh_growth: float = typer.Option(4.0, "--refresh-growth", help="With --drift, run DASEIN again once the store holds this many times the samples the live version learned from (0: never)"),
     cr_policy: bool = typer.Option(True, "--cr-policy/--no-cr-policy", help="A round at a very low SNR rolls out a larger CR (the paper, Sec. IV-C)"),
     cr_boost: float = typer.Option(0.25, "--cr-boost", help="The larger CR"),
     cr_boost_below: float = typer.Option(-16.0, "--cr-boost-below", help="... when a target SNR is below this (dB)"),
@@ -254,7 +255,7 @@ def adapter(
 
     drift_cfg = DriftConfig(enabled=drift, snr_threshold_db=drift_snr_db, snr_hold_s=drift_hold,
                             domain_hold_s=drift_domain_hold, z=drift_z, feature_alpha=drift_alpha,
-                            keep_samples=keep_samples)
+                            keep_samples=keep_samples, refresh_growth=refresh_growth)
     policy = CrPolicy(enabled=cr_policy, boost_cr=cr_boost, boost_below_db=cr_boost_below,
                       restore_above_db=cr_restore_above)
     drift_cfg.validate()

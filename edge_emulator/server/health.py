@@ -1,7 +1,8 @@
 """Label-free health of the edge server's predictions, over a sliding window, per model version.
 
-What the adaptation service's domain-drift detector reads (:mod:`edge_emulator.adapter.drift`).
-Only *complete* frames count (every view in, none zeroed for another version): a dead device's
+The adaptation service's domain-drift detector (:mod:`edge_emulator.adapter.drift`) votes on
+the three prediction signals; the received features' per-link MMD is reported beside them (the
+detector's feature test runs in the service itself, on the cameras' backbone features). Only *complete* frames count (every view in, none zeroed for another version): a dead device's
 zeroed view or a switch's mismatched frame says nothing about the target domain.
 
 Per frame, from the decoder's posterior ``p`` (C classes) and the received features ``z_hat``
