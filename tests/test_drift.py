@@ -114,6 +114,22 @@ def test_channel_detector_ignores_noise_and_one_spike():
     assert noisy.thr[0] == pytest.approx(4.0 * np.std([0.0, 2.0, -2.0, 1.0, -1.0], ddof=1))
 
 
+def test_channel_detector_ignores_a_noisy_estimate_above_its_ceiling():
+    """A 20 dB link whose estimate wanders 13-30 dB (a small difference of powers): no drift
+    against its trained 20 dB; a fade to -15 dB is one; the round trains at the estimates as
+    they are (not capped)."""
+    det = ChannelDetector(2, DriftConfig(snr_hold_s=0.0, snr_calib=3, snr_settle=2))
+    det.reset([20.0, 20.0])
+    rng = np.random.default_rng(0)
+    for i in range(40):
+        assert det.update([float(rng.uniform(13, 30)), 20.0], float(i)) is DriftState.STABLE
+    assert det.ref == [10.0, 10.0]
+    for i in range(40, 43):
+        det.update([20.0, -15.0], float(i))
+    assert det.state is DriftState.DRIFTED and det.drifted_links() == [1]
+    assert det.current() == [20.0, -15.0]
+
+
 def _health(conf=0.9, ent=0.3, kept=0.95, mmd_z=0.0, n=64, ref_n=64, version=1.0, **kw):
     h = {"version": version, "window": 64.0, "n": float(n), "ref_n": float(ref_n), "epsilon": 0.6,
          "confidence": conf, "confidence_sd": 0.1, "ref_confidence": 0.9, "ref_confidence_sd": 0.1,

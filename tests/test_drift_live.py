@@ -7,6 +7,10 @@ channel round (KD only, at the estimated SNRs), signs and rolls it out; the serv
 new version. Then link 2 fades on to -19 dB, below the CR policy's -16 dB: the next round rolls
 out a larger CR (new compressor and decoder shapes, a new ``a_out`` on the wire), and again no
 frame is decoded across versions (``mismatched`` stays 0) and every view fits its version.
+
+A second run switches the replayed stream from render to clutter: the adaptation service's
+feature test (the devices keep offering their backbone features) sees it and runs a domain round
+on features collected after the drift, again with no operator action.
 """
 
 from __future__ import annotations
@@ -78,7 +82,7 @@ def test_a_link_fade_triggers_a_channel_round_rolled_out_by_itself(ckpt, builtin
                          "--stats", str(tmp_path / "server.json"), *common])
         start("adapter", ["adapter", "--checkpoint", str(ckpt), "--state-dir", str(tmp_path / "adapter-state"),
                           "--adapt-after", "12", "--adapt-epochs", "2", "--finetune-epochs", "3", "--data", data,
-                          "--drift-hold", "3", "--drift-domain-hold", "60", "--cr-boost", "0.25",
+                          "--drift-hold", "3", "--drift-domain-hold", "60", "--cr-boost", "0.25", "--refresh-growth", "0",
                           "--stats", str(tmp_path / "adapter.json"), *common])
         start("devices", ["device", "--checkpoint", str(ckpt), "--replay", "--ids", f"0-{K - 1}", "--fps", str(fps),
                           "--t0", str(t0), "--link-snr", f"{SOURCE_SNR:g}", "--data", data, "--domain", "render",
@@ -136,6 +140,72 @@ def test_a_link_fade_triggers_a_channel_round_rolled_out_by_itself(ckpt, builtin
         srv = monitor.status_of("server", "0")
         assert srv["counters"]["mismatched"] == 0, srv["counters"]
         assert not {k for k in srv.get("rejected", {}) if k in ("wrong_shape", "too_large")}, srv["rejected"]
+        assert all(p.alive() for p in procs.values()), tails()
+    finally:
+        if monitor is not None:
+            monitor.close()
+        if session is not None:
+            session.close()
+        for c in reversed(list(procs.values())):
+            c.stop()
+
+
+def test_a_domain_switch_is_seen_in_the_cameras_features_and_adapted_to_by_itself(ckpt, builtin_small, tmp_path):
+    from edge_emulator.emulator.monitor import Monitor
+    from edge_emulator.emulator.scenario import plan_signature
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    key = os.urandom(32)
+    env = child_env(key.hex())
+    ks = KeySpace("domain")
+    common = ["--connect", ep, "--system", ks.system]
+    fps, t0 = 4.0, float(int(time.time()))
+    data = str(builtin_small)
+    procs: dict[str, Child] = {}
+
+    def start(name: str, args: list[str]) -> None:
+        procs[name] = Child(name, args, tmp_path / "logs" / f"{name}.log", env).start()
+
+    def tails() -> str:
+        return "\n".join(f"--- {n}\n{c.tail(25)}" for n, c in procs.items())
+
+    session = monitor = None
+    try:
+        start("router", ["router", "--listen", ep, "--system", ks.system])
+        assert wait_port("127.0.0.1", port, 30, procs["router"].alive), tails()
+        session = open_session(ZenohConfig(connect=[ep]))
+        monitor = Monitor(session, ks, K)
+        start("server", ["server", "--checkpoint", str(ckpt), "--deadline-ms", "700", *common])
+        start("adapter", ["adapter", "--checkpoint", str(ckpt), "--state-dir", str(tmp_path / "adapter-state"),
+                          "--adapt-after", "16", "--adapt-epochs", "2", "--finetune-epochs", "2", "--data", data,
+                          "--drift-domain-hold", "5", "--refresh-growth", "0", *common])
+        start("devices", ["device", "--checkpoint", str(ckpt), "--replay", "--ids", f"0-{K - 1}", "--fps", str(fps),
+                          "--t0", str(t0), "--link-snr", f"{SOURCE_SNR:g}", "--data", data, "--domain", "render",
+                          "--domains", "clutter", "--link-plan", *common])
+
+        def adapter_info() -> dict:
+            return (monitor.status_of("adapter", "0") or {}).get("info") or {}
+
+        def committed(trigger: str) -> dict | None:
+            done = [r for r in adapter_info().get("rounds") or [] if r["trigger"] == trigger and r["outcome"] == "committed"]
+            return done[0] if done else None
+
+        assert wait_for(lambda: committed("initial") is not None, 400), tails()
+        # the feature test runs against the live version's training samples
+        assert wait_for(lambda: ((adapter_info().get("drift") or {}).get("domain") or {}).get("features") is not None,
+                        120), (adapter_info().get("drift"), tails())
+        origin = time.time()
+        msg = {"origin": origin, "schedule": f"1:0s={SOURCE_SNR:g}", "base_db": [SOURCE_SNR] * K,
+               "domain_times": [0.0, 1.0], "domain_names": ["render", "clutter"]}
+        session.put(ks.link_plan(), encode("link_plan", **msg, sig=plan_signature(key, msg, ks.system)))
+        assert wait_for(lambda: committed("domain") is not None, 400), (adapter_info().get("rounds"), tails())
+        r = committed("domain")
+        assert r["started_at"] > origin and "cameras' features" in r["reason"], r
+        assert r["inputs"]["step"] == "dasein" and r["inputs"]["n_target"] >= 16
+        assert wait_for(lambda: (monitor.status_of("server", "0") or {}).get("version") == r["version"], 60), tails()
+        srv = monitor.status_of("server", "0")
+        assert srv["counters"]["mismatched"] == 0, srv["counters"]
         assert all(p.alive() for p in procs.values()), tails()
     finally:
         if monitor is not None:

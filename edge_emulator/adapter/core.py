@@ -29,6 +29,13 @@
   :func:`edge_emulator.pipeline.domain_features`);
 * once ``adapt_after`` complete target samples are in, runs DASEIN (:func:`.dasein.adapt_system`:
   step 1, then step 2 at the target SNR: the one configured, else the edge server's estimate);
+* with drift detection on, never stops collecting: the devices are asked for offers in every
+  state (:meth:`AdapterCore.wants_offers`), the store is *rolling* (the newest ``keep_samples``),
+  every round trains on all of it, and a committed round's samples (at most ``REFERENCE_MAX``,
+  ``models/reference-v<N>.npy``) are the feature reference of the domain's feature test
+  (:meth:`AdapterCore.check_features`, :class:`.drift.FeatureMonitor`); once the store holds
+  ``refresh_growth`` times the samples the live version learned from, a *data* round runs full
+  DASEIN on it (preempted by a channel or domain request while it trains);
 * adapts again by itself (:mod:`.drift`, :mod:`.rounds`): once a version is live, a channel
   drift (a link's SNR estimate moved beyond its threshold for the hold time) starts a step-2-only
   round (KD from the live version's teacher at the new SNRs, on the stored samples); a domain

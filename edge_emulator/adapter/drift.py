@@ -18,7 +18,11 @@ the standard deviation of those ``calib`` estimates (no link is judged before th
 ``|est_k - ref_k| > thr_k = max(threshold_db, z * sd_k)``. It drifts once some link has been
 beyond for ``hold_s`` seconds *and* its last ``settle`` estimates lie within ``settle_db`` of each
 other (the server's sliding window has turned over to the new level, so the round trains at the
-SNR the link is at, not at a value on the way). ``threshold_db`` = 3 dB (a factor 2 in noise
+SNR the link is at, not at a value on the way). Estimates and references are judged capped at
+``ceiling_db`` (10 dB): above it the estimate ``-10 log10(P_rx - 1)`` rests on a small difference of
+powers (at 20 dB, a 1 % error of the received power is 2 dB), so a good link's noisy estimate
+would otherwise start rounds; and the paper's accuracy curves (Sec. IV-C) are flat above -5 dB, so
+a move between two levels above 10 dB is not a drift worth a round. ``threshold_db`` = 3 dB (a factor 2 in noise
 power) is a design choice, not from the paper (its accuracy-against-SNR curves, Sec. IV-C, change
 little above -5 dB and steeply below -10 dB).
 
@@ -111,6 +115,7 @@ class DriftConfig:
     snr_calib: int = 5  # estimates (one a second) that set a link's reference after a reset
     snr_settle: int = 3
     snr_settle_db: float = 1.0
+    snr_ceiling_db: float = 10.0  # SNRs are judged capped here (module docstring)
     z: float = 4.0
     domain_hold_s: float = 10.0
     domain_release_s: float = 5.0
@@ -171,21 +176,22 @@ class ChannelDetector:
         for k, e in enumerate(est[:self.K]):
             if e is None or not math.isfinite(e):
                 continue
-            self.last[k] = float(e)
-            self._recent[k].append(float(e))
+            self._recent[k].append(float(e))  # as estimated: what a round trains at
+            e = min(float(e), c.snr_ceiling_db)  # as judged
+            self.last[k] = e
             if self.ref[k] is None:
                 self._calib[k].append(float(e))
                 if len(self._calib[k]) >= c.snr_calib:
                     vals = self._calib[k]
                     trained = self._trained[k]
-                    self.ref[k] = float(trained) if trained is not None and math.isfinite(trained) \
-                        else statistics.median(vals)
+                    self.ref[k] = min(float(trained), c.snr_ceiling_db) if trained is not None and \
+                        math.isfinite(trained) else statistics.median(vals)
                     self.thr[k] = max(c.snr_threshold_db, c.z * statistics.stdev(vals))
                 continue
             if abs(e - self.ref[k]) > self.thr[k]:
                 beyond = True
-                r = self._recent[k]
-                settled = settled and len(r) == r.maxlen and max(r) - min(r) <= c.snr_settle_db
+                r = [min(x, c.snr_ceiling_db) for x in self._recent[k]]
+                settled = settled and len(r) == self.cfg.snr_settle and max(r) - min(r) <= c.snr_settle_db
         return self.hold.update(beyond, t, settled)
 
     def current(self) -> list[float | None]:

@@ -17,9 +17,11 @@ the rollout cleanly (nothing committed; state ``failed``, the missing parties in
 record); one that never confirms the switch is recorded as ``unconfirmed``.
 
 Rounds (:mod:`.rounds`, :mod:`.drift`): with ``drift`` enabled (the default of ``edge-emu adapter``),
-once a version is live the adapter watches the server's SNR estimates and health and starts a
-new round by itself on a drift: a channel round trains at once (KD, seconds), a domain round
-collects afresh first. Its status (``info.rounds``, ``info.drift``, ``info.pending_round``) and
+the collection never stops (the status says ``offers: true``), and once a version is live the
+adapter watches the server's SNR estimates and health and the cameras' features, and starts a
+new round by itself: on a channel drift (trains at once: KD, seconds), on a domain drift
+(collects afresh first), or once the store has grown (a data round, preempted by either drift).
+The rounds are polled on every pass of the loop, also while one trains. Its status (``info.rounds``, ``info.drift``, ``info.pending_round``) and
 stats (``rounds``) list every round. Who a status
 message is from is read from its key, never from its payload (:meth:`.core.AdapterCore.on_status`).
 """
@@ -211,8 +213,10 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
         while not rt.stop.is_set():
             now = time.time()
             state = core.state
-            if "thread" not in train_box and _poll(core, now, rt.rejects) is not None:
-                state = core.state  # a channel round trains at once; a domain round collects first
+            # every pass, also while a round trains: the detectors' requests queue up (and a data
+            # round still training is preempted); a round starts only once the live one is settled
+            if _poll(core, now, rt.rejects) is not None:
+                state = core.state  # a channel or data round trains at once; a domain round collects first
             if state in ("collecting", "training") and "thread" not in train_box and (
                     core.ready() if state == "collecting" else core.sched.open_round is not None):
                 if state == "collecting":
