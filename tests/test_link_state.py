@@ -303,3 +303,36 @@ def test_link_flags_are_checked_before_any_work(args, message, tmp_path):
     r = runner.invoke(app, args)
     assert r.exit_code == 2 and message in r.output, r.output
     assert r.output.strip().count("\n") == 0 and "dataset" not in r.output and "checkpoint" not in r.output, r.output
+
+
+# --- the emulator's devices hold a fading gain over its coherence time --------------------------
+
+
+def test_a_device_holds_its_fading_gain_for_coherence_frames_and_the_link_uses_it():
+    """A device encodes one frame per call, so the gain cannot come from the call's batch: it is
+    held per coherence block of frame ids (block ``frame // coherence``) and handed to the link.
+    With perfect CSI and zero-forcing, ``z_hat = z + n / h``: the received noise power of a frame
+    is ``N0 / |h|^2`` of that frame's block, the same for every frame of a block."""
+    from edge_emulator.device.core import DeviceCore
+    from edge_emulator.transport import RejectCounter
+
+    cfg = cfg_of(fading="rayleigh", coherence=4, cr=1.0, feature_dim=256)
+    system = EdgeInferenceSystem(cfg, None).eval()
+    dev = DeviceCore(system, 0, key=bytes(32), rejects=RejectCounter(), backbone=False, snr_db=10.0)
+    blocks = [dev.block_gains(fr) for fr in range(12)]
+    assert all(torch.equal(blocks[i], blocks[4 * (i // 4)]) for i in range(12))
+    assert not torch.equal(blocks[0], blocks[4]) and not torch.equal(blocks[4], blocks[8])
+    assert dev.block_gains(None) is None
+    f = torch.rand(256)
+    with torch.inference_mode():
+        z = dev.compressor(f.unsqueeze(0))[0]
+    n0 = 10 ** (-10.0 / 10)
+    dev2 = DeviceCore(system, 0, key=bytes(32), rejects=RejectCounter(), backbone=False, snr_db=10.0)
+    for fr in range(12):
+        g = dev2.block_gains(fr)  # the gain of this frame's block (encode_feature gets the same one)
+        noise = dev2.encode_feature(f, fr) - z
+        expected = n0 / float(g.abs() ** 2)
+        assert abs(float(noise.pow(2).mean()) - expected) <= SIGMAS * expected * math.sqrt(2.0 / 256), (fr, expected)
+    awgn = DeviceCore(EdgeInferenceSystem(cfg_of(), None).eval(), 0, key=bytes(32), rejects=RejectCounter(),
+                      backbone=False)
+    assert awgn.block_gains(3) is None

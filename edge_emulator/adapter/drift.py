@@ -267,27 +267,37 @@ class FeatureMonitor:
 
 
 class DomainDetector:
-    """Domain drift from the cameras' features and the server's health (module docstring)."""
+    """Domain drift from the cameras' features and the server's health (module docstring).
+
+    Two hold state machines: the feature test's (no debounce: every test of the hold must be
+    beyond; consecutive windows overlap, and one test below alpha says little) and the prediction
+    signals' (``domain_release_s``: a debounce for a borderline vote). The domain is DRIFTED once
+    either is, SUSPECT while either is."""
 
     def __init__(self, cfg: DriftConfig) -> None:
         self.cfg = cfg
-        self.hold = HoldDetector(cfg.domain_hold_s, cfg.domain_release_s)
+        self.hold = HoldDetector(cfg.domain_hold_s, cfg.domain_release_s)  # the prediction signals
+        self.feature_hold = HoldDetector(cfg.domain_hold_s)
         self.votes: dict[str, bool] | None = None  # the prediction signals' (None: not judged)
         self.feature: dict[str, Any] | None = None  # the last feature test judged (with its vote)
         self.version: int | None = None
 
     @property
     def state(self) -> DriftState:
-        return self.hold.state
+        states = (self.hold.state, self.feature_hold.state)
+        for s in (DriftState.DRIFTED, DriftState.SUSPECT):
+            if s in states:
+                return s
+        return DriftState.STABLE
 
     def reset(self) -> None:
         self.hold.reset()
+        self.feature_hold.reset()
         self.votes = None
         self.feature = None
 
-    def _beyond(self) -> bool:
-        f = bool(self.feature and self.feature["beyond"])
-        return f or sum(bool((self.votes or {}).get(s)) for s in PREDICTION_SIGNALS) >= self.cfg.min_votes
+    def _predictions_beyond(self) -> bool:
+        return sum(bool((self.votes or {}).get(s)) for s in PREDICTION_SIGNALS) >= self.cfg.min_votes
 
     def update(self, health: dict[str, Any], live_version: int, t: float, channel_quiet: bool = True) -> DriftState:
         """A health report of the server; ``channel_quiet``: the predictions may be judged now."""
@@ -297,12 +307,14 @@ class DomainDetector:
         else:
             self.version = live_version
             self.votes = health_votes(health, self.cfg.z)
-        return self.hold.update(self._beyond(), t)
+        self.hold.update(self._predictions_beyond(), t)
+        return self.state
 
     def update_features(self, result: dict[str, Any] | None, t: float) -> DriftState:
         """A feature test (:class:`FeatureMonitor`; None: not judged now)."""
         self.feature = None if result is None else {**result, "beyond": bool(result["p"] < self.cfg.feature_alpha)}
-        return self.hold.update(self._beyond(), t)
+        self.feature_hold.update(bool(self.feature and self.feature["beyond"]), t)
+        return self.state
 
     def to_json(self) -> dict[str, Any]:
         return {"state": self.state.value, "votes": self.votes, "features": self.feature, "version": self.version}

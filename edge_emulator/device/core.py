@@ -25,6 +25,7 @@ from typing import Any
 
 import torch
 
+from ..channels.fading import draw_gains
 from ..models import EdgeInferenceSystem
 from ..models.extractor import preprocess
 from ..transport import device_party, encode
@@ -72,6 +73,7 @@ class DeviceCore:
         self.link = system.device_link(k).eval()  # stateless: the SNR goes into each call
         self.offer_every = int(offer_every)
         self.noise = torch.Generator().manual_seed(seed * 1009 + k)  # this device's channel-noise draws
+        self._gain: tuple[int, torch.Tensor] | None = None  # (coherence block, its fading gain [1, 1])
         # the frozen source feature standardisation of this device (random-init backbones only)
         self.norm = bool(system.normalizer.enabled)
         self.mean = system.normalizer.mean[k].detach().clone()
@@ -111,21 +113,37 @@ class DeviceCore:
             self.mean, self.std = state["normalizer.mean"].float(), state["normalizer.std"].float()
 
     @torch.inference_mode()
-    def encode_view(self, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def encode_view(self, view: torch.Tensor, frame: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """uint8 [3, v, v] view -> (f [a_in], z_hat [a_out]) with the active compressor."""
         t = time.perf_counter()
         f = self.extractor(preprocess(view.unsqueeze(0)))[0]  # [a_in]
         self.stages.add("backbone", time.perf_counter() - t)
-        return f, self.encode_feature(f)
+        return f, self.encode_feature(f, frame)
+
+    def block_gains(self, frame: int | None) -> torch.Tensor | None:
+        """The fading gain ``[1, 1]`` of this device's link for ``frame``: held over ``coherence``
+        consecutive frame ids (block ``frame // coherence``), drawn afresh from the device's noise
+        generator when the block changes. None for an AWGN link or without a frame id (then the
+        link draws a gain per call: one frame)."""
+        model = getattr(self.link, "model", None)
+        if model is None or model.is_awgn or frame is None:
+            return None
+        block = int(frame) // int(model.coherence)
+        if self._gain is None or self._gain[0] != block:
+            self._gain = (block, draw_gains(model, (1,), 1, self.noise))
+        return self._gain[1]
 
     @torch.inference_mode()
-    def encode_feature(self, f: torch.Tensor) -> torch.Tensor:
-        """Backbone feature f [a_in] -> channel output z_hat [a_out] (active compressor, own link)."""
+    def encode_feature(self, f: torch.Tensor, frame: int | None = None) -> torch.Tensor:
+        """Backbone feature f [a_in] -> channel output z_hat [a_out] (active compressor, own link;
+        a fading link's gain held over its coherence block of ``frame``)."""
         t = time.perf_counter()
         f = f.float().unsqueeze(0)
         fn = (f - self.mean) / self.std if self.norm else f
         z = self.compressor(fn)  # [1, a_out], unit power (tanh-bounded for digital)
-        z_hat = self.link(z.unsqueeze(1), snr_db=self.snr_db, generator=self.noise)[0, 0]  # link expects [B, 1, a]
+        g = self.block_gains(frame)
+        kw = {} if g is None else {"gains": g}
+        z_hat = self.link(z.unsqueeze(1), snr_db=self.snr_db, generator=self.noise, **kw)[0, 0]  # link expects [B, 1, a]
         self.stages.add("compressor", time.perf_counter() - t)
         return z_hat
 
@@ -134,7 +152,7 @@ class DeviceCore:
         """One frame from the camera's view: (features envelope, offer envelope or None)."""
         t_capture = time.time() if t_capture is None else t_capture
         self.vm.advance(frame)  # switch exactly at the commit's frame
-        f, z_hat = self.encode_view(view)
+        f, z_hat = self.encode_view(view, frame)
         return self._envelopes(frame, f, z_hat, label, t_capture)
 
     def process_features(self, frame: int, f: torch.Tensor, label: int | None = None,
@@ -142,7 +160,7 @@ class DeviceCore:
         """One frame from its cached backbone feature f [a_in] (a replay device)."""
         t_capture = time.time() if t_capture is None else t_capture
         self.vm.advance(frame)
-        return self._envelopes(frame, f, self.encode_feature(f), label, t_capture)
+        return self._envelopes(frame, f, self.encode_feature(f, frame), label, t_capture)
 
     def _envelopes(self, frame: int, f: torch.Tensor, z_hat: torch.Tensor, label: int | None,
                    t_capture: float) -> tuple[bytes, bytes | None]:
