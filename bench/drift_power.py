@@ -15,6 +15,11 @@ domain. Two families of statistics:
   the cameras' backbone features: reference = ``--train-samples`` samples (what a version learned
   from), live = the newest 64; its permutation p-value.
 
+* false alarms on a stream of the reference domain alone (``--null-streams`` streams of
+  ``--stream-seconds`` s at 4 frames/s): one feature test a second of the newest 64 frames against
+  656 earlier samples, as the service runs it, and when the hold rule (10 s) would have fired,
+  without a debounce (the service's rule) and with a 5 s one.
+
 Prints a table and writes JSON. The scores of the prediction signals are printed too (mean
 confidence on each domain), since a detector that reads only them misses a shift the model is
 confident about.
@@ -65,6 +70,31 @@ def per_link_z(ref: np.ndarray, live: np.ndarray, K: int, window: int) -> float:
     return float(h.snapshot()["mmd_z"])
 
 
+def null_streams(x: np.ndarray, n: int, seconds: int, w: int, rng: np.random.Generator, fps: int = 4,
+                 n_ref: int = 656, alpha: float = 0.01, hold_s: float = 10.0) -> dict:
+    """When the feature test's hold rule fires on streams of one domain (module docstring)."""
+    from edge_emulator.adapter.drift import DriftState, HoldDetector
+
+    fired: dict[str, list] = {"0 s": [], "5 s": []}
+    below = []
+    for s in range(n):
+        order = rng.permutation(len(x))
+        mon = FeatureMonitor(window=w, seed=s)
+        mon.set_reference(x[order[:n_ref]])
+        stream = x[order[n_ref:]]
+        ps = [mon.test(stream[end - w:end])["p"] for end in range(w, min(len(stream), w + fps * seconds), fps)]
+        below += [p < alpha for p in ps]
+        for rel, name in ((0.0, "0 s"), (5.0, "5 s")):
+            h, at = HoldDetector(hold_s, rel), None
+            for t, p in enumerate(ps):
+                if h.update(p < alpha, float(t)) is DriftState.DRIFTED:
+                    at = t
+                    break
+            fired[name].append(at)
+    return {"streams": n, "seconds": seconds, "alpha": alpha, "hold_s": hold_s, "fired_at_s": fired,
+            "share_below_alpha": float(np.mean(below)) if below else None}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True)
@@ -76,6 +106,8 @@ def main() -> None:
     ap.add_argument("--train-samples", default="80,320,1024")
     ap.add_argument("--windows", type=int, default=20)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--null-streams", type=int, default=6)
+    ap.add_argument("--stream-seconds", type=int, default=340)
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     torch.set_num_threads(1)
@@ -119,7 +151,8 @@ def main() -> None:
         rows.append({"statistic": f"backbone features, {n} training samples (p-value)", "rule": "p < 0.01",
                      "null_min_p": float(min(npv)), "null_share_beyond": float(np.mean(np.array(npv) < 0.01)),
                      "shifted_max_p": float(max(apv)), "shifted_share_beyond": float(np.mean(np.array(apv) < 0.01))})
-    out = {"reference": a.reference, "shifted": a.shifted, "snr_db": snr, "window": w, "windows": a.windows,
+    alarms = null_streams(fa, a.null_streams, a.stream_seconds, w, rng)
+    out = {"false_alarms": alarms, "reference": a.reference, "shifted": a.shifted, "snr_db": snr, "window": w, "windows": a.windows,
            "confidence": {a.reference: float(ca.mean()), a.shifted: float(cc.mean())}, "rows": rows,
            "command": " ".join(["python", "bench/drift_power.py", *sys.argv[1:]])}
     print(f"mean confidence: {a.reference} {ca.mean():.3f}, {a.shifted} {cc.mean():.3f}")
@@ -130,6 +163,10 @@ def main() -> None:
         else:
             print(f"{r['statistic']:62s} null: min p {r['null_min_p']:.3f}, beyond {100 * r['null_share_beyond']:.0f} % | "
                   f"shifted: max p {r['shifted_max_p']:.3f}, beyond {100 * r['shifted_share_beyond']:.0f} %")
+    for rel, fired in alarms["fired_at_s"].items():
+        print(f"null streams ({a.null_streams} x {a.stream_seconds} s of {a.reference}), hold 10 s, debounce {rel}: "
+              f"fired in {sum(f is not None for f in fired)} (at {fired}); share of tests p < 0.01: "
+              f"{alarms['share_below_alpha']:.3f}")
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps(out, indent=2))

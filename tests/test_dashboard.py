@@ -22,6 +22,7 @@ import pytest
 import edge_emulator.emulator.common  # noqa: F401  (registers the status schema)
 from edge_emulator.dashboard import AdapterState, DashboardServer, DashboardState, Outcome, RoundTracker
 from edge_emulator.transport import KeySpace, WireError, ZenohConfig, decode, encode, free_port, open_session
+from _wait import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -205,16 +206,6 @@ def zenoh_net():
 def _get(url: str) -> tuple[int, dict, bytes]:
     with urllib.request.urlopen(url, timeout=5) as r:
         return r.status, dict(r.headers), r.read()
-
-
-def wait_for(pred, timeout: float, step: float = 0.05):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    return pred()
 
 
 def test_dashboard_served_over_zenoh_page_stream_restarts_and_garbage(zenoh_net):

@@ -24,6 +24,7 @@ import pytest
 import zenoh
 
 from edge_emulator.transport import KeySpace, TransportError, ZenohConfig, free_port, open_session, run_router
+from _wait import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -31,15 +32,6 @@ GEN_CERTS = DEPLOY / "gen-certs.sh"
 KS = KeySpace("deploytest")
 OPENSSL = shutil.which("openssl")
 needs_openssl = pytest.mark.skipif(OPENSSL is None, reason="openssl not installed: cannot generate test certificates")
-
-
-def wait_for(pred, timeout: float = 10.0, step: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return bool(pred())
 
 
 def _load_mrc():

@@ -128,6 +128,8 @@ def test_channel_detector_ignores_a_noisy_estimate_above_its_ceiling():
         det.update([20.0, -15.0], float(i))
     assert det.state is DriftState.DRIFTED and det.drifted_links() == [1]
     assert det.current() == [20.0, -15.0]
+    det.update([27.0, -15.0], 43.0)  # the good link's estimate wanders on: the round keeps its trained 20 dB
+    assert det.round_snrs() == [20.0, -15.0] and det.current()[0] == 23.5
 
 
 def _health(conf=0.9, ent=0.3, kept=0.95, mmd_z=0.0, n=64, ref_n=64, version=1.0, **kw):

@@ -23,6 +23,7 @@ import pytest
 
 from edge_emulator.emulator.procs import Child, child_env, wait_port
 from edge_emulator.transport import KeySpace, ZenohConfig, encode, free_port, open_session
+from _wait import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -30,15 +31,6 @@ SOURCE_SNR = 20.0
 FADED = -15.0
 DEEP = -19.0
 K = 4
-
-
-def wait_for(pred, timeout: float, step: float = 0.2) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return bool(pred())
 
 
 @pytest.fixture(scope="module")

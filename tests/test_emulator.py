@@ -27,6 +27,7 @@ import zenoh
 from edge_emulator.transport.weights import commit_signature
 from edge_emulator.emulator.procs import Child, child_env, wait_port
 from edge_emulator.transport import KeySpace, ZenohConfig, encode, free_port, open_session, pack_bundle
+from _wait import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -37,15 +38,6 @@ SOURCE_SNR = 20.0
 # DASEIN step 2 at the estimated SNR wins them back). `make demo` shows the domain shift (render ->
 # clutter) with the ImageNet MobileNetV2 when that file is available offline.
 TARGET_SNR = "-6"
-
-
-def wait_for(pred, timeout: float, step: float = 0.1) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return bool(pred())
 
 
 @pytest.fixture(scope="module")

@@ -178,6 +178,56 @@ def test_snr_estimate_from_received_power():
     assert abs(est.estimate(0) - 0.0) < 0.5 and abs(est.estimate(1) + 3.0) < 0.5
 
 
+@pytest.mark.parametrize("snr", [-5.0, 5.0, 15.0])
+def test_pilot_noise_estimate_is_n0_within_its_standard_error(snr):
+    """``N0_hat = mean |y / h - x|^2`` has mean ``N0 / |h|^2`` and, ``|n|^2`` being exponential, a
+    relative standard error ``1 / sqrt(n)`` (channels/pilots.py)."""
+    from edge_emulator.channels.pilots import pilot_noise_power, received_pilots
+
+    g = torch.Generator().manual_seed(int(snr) + 50)
+    n, frames = 8, 2_000
+    est = np.mean([pilot_noise_power(received_pilots(n, snr, g).numpy()) for _ in range(frames)])
+    n0 = 10 ** (-snr / 10)
+    assert abs(est - n0) <= 4 * n0 / math.sqrt(n * frames), (est, n0)
+    h = torch.tensor(0.5 + 0.5j)  # a faded frame: the residual after equalisation is n / h
+    faded = np.mean([pilot_noise_power(received_pilots(n, snr, g, h).numpy()) for _ in range(frames)])
+    assert abs(faded - n0 / 0.5) <= 4 * (n0 / 0.5) / math.sqrt(n * frames)
+    for bad in (np.zeros(3, np.float32), np.zeros(0, np.float32), np.full(4, np.nan, np.float32),
+                np.zeros(2 * 65, np.float32)):
+        with pytest.raises(ValueError):
+            pilot_noise_power(bad)
+
+
+def test_a_digital_link_gets_an_snr_estimate_from_its_pilots():
+    """Digital devices send their frames' received pilots; the server's estimate per link is within
+    4 standard errors of each link's set SNR (in dB: 4.34 / sqrt(n pilots)), an analog-style power
+    estimate of the de-quantised z would say nothing; a view with malformed pilots is refused."""
+    from edge_emulator.device.core import DeviceCore
+    from edge_emulator.server.core import ServerCore
+
+    system = make_system(channel="digital", bits=2, modulation="qpsk")
+    set_db = [-8.0, 0.0, 6.0, 12.0]
+    devs = [DeviceCore(system, k, key=KEY, rejects=RejectCounter(), backbone=False, snr_db=set_db[k]) for k in range(K)]
+    srv = ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=RejectCounter(), deadline_s=0.05,
+                     snr_window=128)
+    f = torch.rand(A_IN)
+    for frame in range(128):
+        for k, d in enumerate(devs):
+            env, _ = d.process_features(frame, f)
+            srv.on_features(env, k)
+    est = srv.snr_estimates()
+    n = 128 * int(system.cfg.pilots)
+    tol = 4 * 4.34 / math.sqrt(n)  # dB: 10 log10(1 + 1/sqrt(n)) ~ 4.34 / sqrt(n)
+    # (the trimmed mean of exponential-like per-frame estimates is biased low by a little: 0.3 dB allowed)
+    assert all(abs(e - s) <= tol + 0.3 for e, s in zip(est, set_db)), (est, set_db)
+    bad = feat(200, 0, np.zeros(system.cfg.a_out, np.float32), pilots=np.zeros(3, np.float32))
+    with pytest.raises(WireError) as e:
+        srv.on_features(bad, 0)
+    assert e.value.reason == "bad_pilots"
+    analog = DeviceCore(make_system(), 0, key=KEY, rejects=RejectCounter(), backbone=False)
+    assert analog.link_pilots(3) is None
+
+
 # --------------------------------------------------------------------------- rollout
 def test_rollout_switches_exactly_at_the_commit_frame_and_never_mixes_versions():
     from edge_emulator.server.core import ServerCore

@@ -54,18 +54,10 @@ from edge_emulator.transport import (
     unpack_bundle,
 )
 from edge_emulator.transport import weights as wmod
+from _wait import wait_for
 
 KEY = bytes(range(32))
 KS = KeySpace("test")
-
-
-def wait_for(pred, timeout: float = 10.0, step: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return bool(pred())
 
 
 def features_msg(frame: int = 7, device: int = 1, a_out: int = 16) -> bytes:

@@ -487,7 +487,7 @@ class AdapterCore:
         with self._lock:
             ch, dom = self.channel.state, self.domain.state
         if ch is DriftState.DRIFTED:
-            snr = self.channel.current()
+            snr = self.channel.round_snrs()
             links = self.channel.drifted_links()
             how = self.sched.request(Trigger.CHANNEL, now, f"links {[k + 1 for k in links]} moved beyond "
                                      f"{[round(self.channel.thr[k], 2) for k in links]} dB", snr)
@@ -531,12 +531,13 @@ class AdapterCore:
         return float(self.st["rollouts"].get(v, {}).get("cr", self.cfg.cr)) if v else float(self.cfg.cr)
 
     def _snr_now(self, asked: list | None) -> list[float]:
-        """Per link the level it is at now (the channel detector's recent estimates, once it is
-        calibrated), else ``asked`` (the request's SNRs, or those the live version trained at),
-        else the server's estimate."""
+        """Per link what a round trains at: once the channel detector is calibrated, its
+        :meth:`~.drift.ChannelDetector.round_snrs` (a moved link's level now, the others' trained
+        SNR); else ``asked`` (the request's SNRs, or those the live version trained at), else the
+        server's estimate."""
         est = self.target_snr_estimate()
         with self._lock:  # the links' level now (a request queued behind a round may be older)
-            cur = self.channel.current() if self.channel.calibrated else [None] * self.K
+            cur = self.channel.round_snrs() if self.channel.calibrated else [None] * self.K
         asked = asked or est
         return [c if c is not None else (e if e is not None and math.isfinite(e) else est[k])
                 for k, (c, e) in enumerate(zip(cur, asked))]

@@ -195,8 +195,17 @@ class ChannelDetector:
         return self.hold.update(beyond, t, settled)
 
     def current(self) -> list[float | None]:
-        """Per link the median of its last ``settle`` estimates (what a round trains at)."""
+        """Per link the median of its last ``settle`` estimates."""
         return [statistics.median(r) if r else None for r in self._recent]
+
+    def round_snrs(self) -> list[float | None]:
+        """What a round trains at, per link: a link that moved beyond its threshold, the median of
+        its last estimates; one that did not, the SNR the live version was trained at (where
+        known: a good link's estimate wanders by several dB, and chasing it would change the
+        links that are fine), else its last estimates."""
+        cur, moved = self.current(), set(self.drifted_links())
+        return [c if k in moved or self._trained[k] is None or not math.isfinite(self._trained[k])
+                else float(self._trained[k]) for k, c in enumerate(cur)]
 
     def drifted_links(self) -> list[int]:
         return [k for k in range(self.K) if self.ref[k] is not None and self.last[k] is not None

@@ -26,6 +26,7 @@ from typing import Any
 import torch
 
 from ..channels.fading import draw_gains
+from ..channels.pilots import received_pilots
 from ..models import EdgeInferenceSystem
 from ..models.extractor import preprocess
 from ..transport import device_party, encode
@@ -147,6 +148,14 @@ class DeviceCore:
         self.stages.add("compressor", time.perf_counter() - t)
         return z_hat
 
+    def link_pilots(self, frame: int | None) -> torch.Tensor | None:
+        """A digital link's received pilots of this frame (``cfg.pilots`` of them, equalised with
+        the frame's gain; :mod:`edge_emulator.channels.pilots`): how the server estimates a
+        digital link's SNR. None for an analog link (its power says the noise)."""
+        if self.cfg.channel != "digital":
+            return None
+        return received_pilots(int(self.cfg.pilots), self.snr_db, self.noise, self.block_gains(frame))
+
     def process(self, frame: int, view: torch.Tensor, label: int | None = None,
                 t_capture: float | None = None) -> tuple[bytes, bytes | None]:
         """One frame from the camera's view: (features envelope, offer envelope or None)."""
@@ -165,9 +174,11 @@ class DeviceCore:
     def _envelopes(self, frame: int, f: torch.Tensor, z_hat: torch.Tensor, label: int | None,
                    t_capture: float) -> tuple[bytes, bytes | None]:
         version = self.vm.active
+        pilots = self.link_pilots(frame)
+        extra = {} if pilots is None else {"pilots": pilots.numpy()}
         feat = encode("features", frame=int(frame), device=self.k, version=version, t_capture=t_capture,
                       t_send=time.time(), z=z_hat.float().contiguous().numpy(),
-                      label=None if label is None else int(label))
+                      label=None if label is None else int(label), **extra)
         offer = None
         if self.offer_every > 0 and frame % self.offer_every == 0:
             offer = encode("offer", frame=int(frame), device=self.k, version=version,

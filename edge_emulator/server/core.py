@@ -25,8 +25,10 @@
   sliding window (robust to outliers), the estimate clamped into ``[min_snr_db, max_snr_db]``
   (-20 .. 40 dB); a view whose power no link within that range can produce (beyond 4 x (1 +
   10^2)) is left out of the estimate and counted (``snr_outliers``). The digital link's
-  output is demodulated and de-quantised, so its power says nothing about the noise: no
-  estimate (None) there.
+  output is demodulated and de-quantised, so its power says nothing about the noise: there the
+  estimate comes from the frame's received pilot symbols (``pilots``,
+  :mod:`edge_emulator.channels.pilots`): ``P_rx = 1 + N0_hat``, the same window and formula; a
+  view without pilots adds nothing, one with malformed pilots is refused (``bad_pilots``).
 * **Health.** Label-free signals of the predictions of the current version over a sliding
   window (:mod:`.health`): mean confidence, entropy, the share above the KD mask threshold and a
   feature MMD against the version's reference (captured from its first window), in ``status()``
@@ -66,6 +68,7 @@ from ..emulator.versioning import VersionManager
 from ..transport import WireError, decode
 from ..transport.fastwire import FeaturesDecoder
 from ..transport.weights import meta_a_out
+from ..channels.pilots import pilot_noise_power
 from .health import KD_EPSILON, HealthMonitor
 
 log = logging.getLogger(__name__)
@@ -177,7 +180,8 @@ class ServerCore:
         self._a_out: dict[int, int] = {0: self.a_out}  # version -> its a_out (from its decoder)
         self.health = HealthMonitor(health_window, epsilon, num_links=self.K)
         self._np: dict[int, tuple] = {}
-        self.snr = SnrEstimator(self.K, snr_window) if cfg.channel == "analog" else None
+        self.snr = SnrEstimator(self.K, snr_window)
+        self.digital = cfg.channel == "digital"
         self._cond = threading.Condition()
         self._decode_lock = threading.Lock()  # decode runs on the views' threads and the main loop
         self.stages = StageTimes(SERVER_STAGES)  # transport (publish -> receive), server (last view -> decoded)
@@ -287,7 +291,14 @@ class ServerCore:
         a = self.a_out_of(m.version)
         if len(z) != a:
             raise WireError("wrong_shape", f"z has shape [{len(z)}], expected [{a}] (version {m.version})")
-        return m, power
+        if not self.digital:
+            return m, power / a  # per sample: 1 + the link's noise power
+        if m.pilots is None:
+            return m, None  # (an older device: no estimate from this view)
+        try:
+            return m, 1.0 + pilot_noise_power(m.pilots)
+        except ValueError as exc:
+            raise WireError("bad_pilots", str(exc)) from None
 
     def _decoder_shapes(self, base: dict, meta: dict) -> dict:
         """The decoder's tensor shapes for the ``a_out`` a bundle's signed meta names (ValueError
@@ -323,7 +334,7 @@ class ServerCore:
         elif s.mask >> k & 1:
             raise WireError("duplicate_view", f"frame {frame} already has device {k}'s view")
         self._file(s, k, m, t_recv)
-        if self.snr is not None and not self.snr.add(k, power / self.a_out):
+        if power is not None and not self.snr.add(k, power):
             self.counters["snr_outliers"] += 1
         if s.n > 0 and s.mask & self._expect == self._expect:  # _complete, inline: every view that is due
             self.ready.append(frame)
@@ -524,14 +535,10 @@ class ServerCore:
         return self.decode(slots)
 
     def snr_views(self) -> list[int]:
-        if self.snr is None:
-            return [0] * self.K
         with self._cond:
             return self.snr.counts()
 
     def snr_estimates(self) -> list[float | None]:
-        if self.snr is None:
-            return [None] * self.K
         with self._cond:
             return self.snr.all()
 
@@ -540,7 +547,7 @@ class ServerCore:
         health = self.health.snapshot()  # (its own lock: the MMD is not computed under the views' lock)
         with self._cond:
             s.update(frame=self.last_decoded, counters=dict(self.counters, open=len(self.open)))
-            s["info"] = {"alive": sorted(self.alive), "snr_db": self.snr.all() if self.snr else None,
+            s["info"] = {"alive": sorted(self.alive), "snr_db": self.snr.all(),
                          "a_out": self.a_out_of(self.vm.active), "health": health,
                          "transport_ms": self.stages.summary().get("transport"),
                          "clock": None if self.window is None else

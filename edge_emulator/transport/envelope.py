@@ -287,6 +287,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "t_send": float,
         "z": _F32_VEC,  # [a_out]
         "label": Opt(int),  # ground truth, for metrics only; never used for decisions
+        # digital links: the equalised received pilot symbols, re/im interleaved (channels/pilots.py)
+        "pilots": Opt(Array(dtypes=("float32",), ndim=1, max_bytes=4 * 2 * 64)),
     },
     # device k -> adapter: un-compressed backbone features for adaptation
     "offer": {

@@ -45,6 +45,7 @@ class _FeaturesWire(msgspec.Struct):
     t_send: float
     z: _ArrayWire
     label: int | None = None
+    pilots: _ArrayWire | None = None
 
 
 class Features(msgspec.Struct):
@@ -57,6 +58,7 @@ class Features(msgspec.Struct):
     t_send: float
     z: np.ndarray
     label: int | None
+    pilots: np.ndarray | None = None  # a digital link's received pilots (channels/pilots.py)
 
 
 class FeaturesDecoder:
@@ -92,8 +94,13 @@ class FeaturesDecoder:
             raise self._slow(raw)
         if self.a_out is not None and z.shape[0] != self.a_out:
             raise WireError("wrong_shape", f"z has shape {list(z.shape)}, expected [{self.a_out}]")
+        pil = m.pilots
+        if pil is not None and (pil.dtype != "float32" or len(pil.shape) != 1 or len(pil.data) != 4 * pil.shape[0]
+                                or pil.shape[0] > 128):
+            raise self._slow(raw)
         return Features(m.frame, m.device, m.version, m.t_capture, m.t_send,
-                        np.frombuffer(z.data, dtype=_F32), m.label)
+                        np.frombuffer(z.data, dtype=_F32), m.label,
+                        None if pil is None else np.frombuffer(pil.data, dtype=_F32))
 
 
 class PredictionEncoder:
