@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -44,32 +45,55 @@ def ckpt(builtin_small, tmp_path_factory) -> Path:
     return out
 
 
-def test_a_link_fade_triggers_a_channel_round_rolled_out_by_itself(ckpt, builtin_small, tmp_path):
+class LiveStack:
+    """A router on a free 127.0.0.1 port, a monitor session on it, and the processes a test starts
+    (``start``); everything closed and stopped on exit (:func:`live_stack`)."""
+
+    def __init__(self, tmp_path: Path, system: str) -> None:
+        self.tmp_path, self.port = tmp_path, free_port()
+        self.ep = f"tcp/127.0.0.1:{self.port}"
+        self.key = os.urandom(32)
+        self.env = child_env(self.key.hex())
+        self.ks = KeySpace(system)
+        self.common = ["--connect", self.ep, "--system", self.ks.system]
+        self.fps, self.t0 = 4.0, float(int(time.time()))
+        self.procs: dict[str, Child] = {}
+        self.session = self.monitor = None
+
+    def start(self, name: str, args: list[str]) -> None:
+        self.procs[name] = Child(name, args, self.tmp_path / "logs" / f"{name}.log", self.env).start()
+
+    def tails(self) -> str:
+        return "\n".join(f"--- {n}\n{c.tail(25)}" for n, c in self.procs.items())
+
+
+@contextmanager
+def live_stack(tmp_path: Path, system: str):
     from edge_emulator.emulator.monitor import Monitor
+
+    st = LiveStack(tmp_path, system)
+    try:
+        st.start("router", ["router", "--listen", st.ep, "--system", st.ks.system])
+        assert wait_port("127.0.0.1", st.port, 30, st.procs["router"].alive), st.tails()
+        st.session = open_session(ZenohConfig(connect=[st.ep]))
+        st.monitor = Monitor(st.session, st.ks, K)
+        yield st
+    finally:
+        if st.monitor is not None:
+            st.monitor.close()
+        if st.session is not None:
+            st.session.close()
+        for c in reversed(list(st.procs.values())):
+            c.stop()
+
+
+def test_a_link_fade_triggers_a_channel_round_rolled_out_by_itself(ckpt, builtin_small, tmp_path):
     from edge_emulator.emulator.scenario import plan_signature
 
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    key = os.urandom(32)
-    env = child_env(key.hex())
-    ks = KeySpace("drift")
-    common = ["--connect", ep, "--system", ks.system]
-    fps, t0 = 4.0, float(int(time.time()))
-    data = str(builtin_small)
-    procs: dict[str, Child] = {}
-
-    def start(name: str, args: list[str]) -> None:
-        procs[name] = Child(name, args, tmp_path / "logs" / f"{name}.log", env).start()
-
-    def tails() -> str:
-        return "\n".join(f"--- {n}\n{c.tail(25)}" for n, c in procs.items())
-
-    session = monitor = None
-    try:
-        start("router", ["router", "--listen", ep, "--system", ks.system])
-        assert wait_port("127.0.0.1", port, 30, procs["router"].alive), tails()
-        session = open_session(ZenohConfig(connect=[ep]))
-        monitor = Monitor(session, ks, K)
+    with live_stack(tmp_path, "drift") as st:
+        key, ks, common, fps, t0, start, tails = st.key, st.ks, st.common, st.fps, st.t0, st.start, st.tails
+        session, monitor, procs = st.session, st.monitor, st.procs
+        data = str(builtin_small)
         start("server", ["server", "--checkpoint", str(ckpt), "--deadline-ms", "700", "--snr-window", "16",
                          "--stats", str(tmp_path / "server.json"), *common])
         start("adapter", ["adapter", "--checkpoint", str(ckpt), "--state-dir", str(tmp_path / "adapter-state"),
@@ -133,41 +157,15 @@ def test_a_link_fade_triggers_a_channel_round_rolled_out_by_itself(ckpt, builtin
         assert srv["counters"]["mismatched"] == 0, srv["counters"]
         assert not {k for k in srv.get("rejected", {}) if k in ("wrong_shape", "too_large")}, srv["rejected"]
         assert all(p.alive() for p in procs.values()), tails()
-    finally:
-        if monitor is not None:
-            monitor.close()
-        if session is not None:
-            session.close()
-        for c in reversed(list(procs.values())):
-            c.stop()
 
 
 def test_a_domain_switch_is_seen_in_the_cameras_features_and_adapted_to_by_itself(ckpt, builtin_small, tmp_path):
-    from edge_emulator.emulator.monitor import Monitor
     from edge_emulator.emulator.scenario import plan_signature
 
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    key = os.urandom(32)
-    env = child_env(key.hex())
-    ks = KeySpace("domain")
-    common = ["--connect", ep, "--system", ks.system]
-    fps, t0 = 4.0, float(int(time.time()))
-    data = str(builtin_small)
-    procs: dict[str, Child] = {}
-
-    def start(name: str, args: list[str]) -> None:
-        procs[name] = Child(name, args, tmp_path / "logs" / f"{name}.log", env).start()
-
-    def tails() -> str:
-        return "\n".join(f"--- {n}\n{c.tail(25)}" for n, c in procs.items())
-
-    session = monitor = None
-    try:
-        start("router", ["router", "--listen", ep, "--system", ks.system])
-        assert wait_port("127.0.0.1", port, 30, procs["router"].alive), tails()
-        session = open_session(ZenohConfig(connect=[ep]))
-        monitor = Monitor(session, ks, K)
+    with live_stack(tmp_path, "domain") as st:
+        key, ks, common, fps, t0, start, tails = st.key, st.ks, st.common, st.fps, st.t0, st.start, st.tails
+        session, monitor, procs = st.session, st.monitor, st.procs
+        data = str(builtin_small)
         start("server", ["server", "--checkpoint", str(ckpt), "--deadline-ms", "700", *common])
         start("adapter", ["adapter", "--checkpoint", str(ckpt), "--state-dir", str(tmp_path / "adapter-state"),
                           "--adapt-after", "16", "--adapt-epochs", "2", "--finetune-epochs", "2", "--data", data,
@@ -199,10 +197,3 @@ def test_a_domain_switch_is_seen_in_the_cameras_features_and_adapted_to_by_itsel
         srv = monitor.status_of("server", "0")
         assert srv["counters"]["mismatched"] == 0, srv["counters"]
         assert all(p.alive() for p in procs.values()), tails()
-    finally:
-        if monitor is not None:
-            monitor.close()
-        if session is not None:
-            session.close()
-        for c in reversed(list(procs.values())):
-            c.stop()
