@@ -131,8 +131,10 @@ class DriftConfig:
             raise ConfigError("drift thresholds (--drift-snr-db, --drift-z) must be > 0")
         if not (self.snr_hold_s >= 0 and self.domain_hold_s >= 0 and self.domain_release_s >= 0):
             raise ConfigError("drift hold times must be >= 0 s")
-        if not 0 < self.feature_alpha < 1 or self.keep_samples < 8:
-            raise ConfigError("drift: 0 < --drift-alpha < 1, --keep-samples >= 8")
+        if not 0 < self.feature_alpha < 1:
+            raise ConfigError(f"--drift-alpha must be within (0, 1), got {self.feature_alpha}")
+        if self.keep_samples < 8:
+            raise ConfigError(f"--keep-samples must be >= 8, got {self.keep_samples}")
         if not (self.refresh_growth == 0 or self.refresh_growth > 1):
             raise ConfigError(f"--refresh-growth must be 0 (off) or > 1, got {self.refresh_growth}")
         if self.snr_calib < 2 or self.snr_settle < 1 or not 1 <= self.min_votes <= 3:
