@@ -134,7 +134,12 @@ def test_a_link_fade_triggers_a_channel_round_rolled_out_by_itself(ckpt, builtin
         assert wait_for(lambda: channel_round(0) is not None, 300), (rounds(), tails())
         r = channel_round(0)
         assert r["inputs"]["step"] == "kd" and r["version"] >= 2 and r["inputs"]["cr"] == pytest.approx(0.1)
-        assert abs(r["inputs"]["snr_db"][1] - FADED) < 3.0 and abs(r["inputs"]["snr_db"][0] - SOURCE_SNR) < 3.0
+        # link 2 at its level now; link 1 did not move: the SNR the live version was trained at (the
+        # initial round's, from the server's pilot estimate)
+        first = rounds()[0]["inputs"]["snr_db"]
+        assert abs(first[0] - SOURCE_SNR) < 3.0, first
+        assert abs(r["inputs"]["snr_db"][1] - FADED) < 3.0 and abs(r["inputs"]["snr_db"][0] - SOURCE_SNR) < 3.0, \
+            (first, r["inputs"])
         assert r["started_at"] > origin
         # the server runs the round's version, and never decoded a frame across versions
         assert wait_for(lambda: server_on(r["version"]), 60), tails()

@@ -198,15 +198,17 @@ def test_pilot_noise_estimate_is_n0_within_its_standard_error(snr):
             pilot_noise_power(bad)
 
 
-def test_a_digital_link_gets_an_snr_estimate_from_its_pilots():
-    """Digital devices send their frames' received pilots; the server's estimate per link is within
-    4 standard errors of each link's set SNR (in dB: 4.34 / sqrt(n pilots)), an analog-style power
-    estimate of the de-quantised z would say nothing; a view with malformed pilots is refused."""
+@pytest.mark.parametrize("channel", ["analog", "digital"])
+def test_a_link_gets_its_snr_estimate_from_its_pilots(channel):
+    """Devices send their frames' received pilots; the server's estimate per link is within 4
+    standard errors of each link's set SNR (in dB: 4.34 / sqrt(n pilots)), a good link's too (an
+    analog-style power estimate of a digital link's de-quantised z would say nothing); a view with
+    malformed pilots is refused."""
     from edge_emulator.device.core import DeviceCore
     from edge_emulator.server.core import ServerCore
 
-    system = make_system(channel="digital", bits=2, modulation="qpsk")
-    set_db = [-8.0, 0.0, 6.0, 12.0]
+    system = make_system(channel="digital", bits=2, modulation="qpsk") if channel == "digital" else make_system()
+    set_db = [-8.0, 0.0, 12.0, 20.0]
     devs = [DeviceCore(system, k, key=KEY, rejects=RejectCounter(), backbone=False, snr_db=set_db[k]) for k in range(K)]
     srv = ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=RejectCounter(), deadline_s=0.05,
                      snr_window=128)
@@ -224,8 +226,28 @@ def test_a_digital_link_gets_an_snr_estimate_from_its_pilots():
     with pytest.raises(WireError) as e:
         srv.on_features(bad, 0)
     assert e.value.reason == "bad_pilots"
-    analog = DeviceCore(make_system(), 0, key=KEY, rejects=RejectCounter(), backbone=False)
-    assert analog.link_pilots(3) is None
+
+
+def test_an_analog_view_without_pilots_is_estimated_from_its_power():
+    """An older device sends no pilots: on an analog link the server falls back to the received
+    power per sample (``1 + sigma^2`` for unit-power z), on a digital one it adds nothing."""
+    from edge_emulator.server.core import ServerCore
+
+    system = make_system()
+    a, rng = system.cfg.a_out, np.random.default_rng(3)
+    srv = ServerCore(system.cfg, system.decoder.state_dict(), key=KEY, rejects=RejectCounter(), deadline_s=0.05,
+                     snr_window=64)
+    sigma2 = 10 ** (-0.0 / 10)  # 0 dB: the power estimate is fine this low
+    for frame in range(64):
+        x = rng.standard_normal(a)
+        x *= math.sqrt(a) / np.linalg.norm(x)
+        z = (x + rng.standard_normal(a) * math.sqrt(sigma2)).astype(np.float32)
+        srv.on_features(feat(frame, 0, z), 0)
+    assert abs(srv.snr_estimates()[0] - 0.0) < 1.0
+    dig = make_system(channel="digital", bits=2, modulation="qpsk")
+    srv_d = ServerCore(dig.cfg, dig.decoder.state_dict(), key=KEY, rejects=RejectCounter(), deadline_s=0.05)
+    srv_d.on_features(feat(0, 0, np.ones(dig.cfg.a_out, np.float32)), 0)
+    assert srv_d.snr_estimates()[0] is None
 
 
 # --------------------------------------------------------------------------- rollout

@@ -1,17 +1,20 @@
-"""Pilot symbols of a digital link, and the receiver's SNR estimate from them.
+"""Pilot symbols of a link, and the receiver's SNR estimate from them.
 
 A digital link delivers demodulated, de-quantised values: their power says nothing about the
-noise, so the edge server cannot estimate its SNR the analog way (``E|z_hat|^2 = 1 + sigma^2``).
-A receiver estimates it from symbols it knows, as every standard preamble allows: each frame,
-the device's link also carries ``P`` pilot symbols ``x = (1 + j) / sqrt(2)`` (QPSK, unit
-energy ``Es = 1``) through the same channel, ``y = h x + n``, ``n ~ CN(0, N0)``, ``Es / N0`` the
+noise. An analog link's power does (``E|z_hat|^2 = 1 + sigma^2``), but on a good link barely:
+its cross term ``2 <z, n> / a_out`` swamps ``sigma^2`` above ``10 log10(a_out / 4)`` dB, so a
+20 dB link's power estimate over 16 frames lands 3 dB or more off in about one window of twelve
+(simulated with unit-power z, ``a_out = 51``: 8 % of windows). A receiver estimates the SNR
+from symbols it knows, as every standard preamble allows, on both kinds: each frame, the
+link also carries ``P`` pilot symbols ``x = (1 + j) / sqrt(2)`` (QPSK, unit energy
+``Es = 1``) through the same channel, ``y = h x + n``, ``n ~ CN(0, N0)``, ``Es / N0`` the
 link's SNR; the receiver equalises them with the channel gain it uses for the data
 (``y / h``; AWGN: ``h = 1``) and the server gets them beside ``z_hat``. Their residual is
 ``n / h``, so
 
     N0_hat = mean_p |y_p / h - x|^2,   E[N0_hat] = N0 / |h|^2,
 
-the noise the decoder sees after equalisation, as the analog estimate measures it. ``|n|^2`` is
+the noise the decoder sees after equalisation, as the power estimate measures it. ``|n|^2`` is
 exponential with mean ``N0``, so ``N0_hat`` over ``n`` pilots has a relative standard error of
 ``1 / sqrt(n)`` (4 pilots a frame, 16 frames: 64 pilots, 12.5 %, about 0.5 dB).
 """

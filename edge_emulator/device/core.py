@@ -149,11 +149,9 @@ class DeviceCore:
         return z_hat
 
     def link_pilots(self, frame: int | None) -> torch.Tensor | None:
-        """A digital link's received pilots of this frame (``cfg.pilots`` of them, equalised with
-        the frame's gain; :mod:`edge_emulator.channels.pilots`): how the server estimates a
-        digital link's SNR. None for an analog link (its power says the noise)."""
-        if self.cfg.channel != "digital":
-            return None
+        """The link's received pilots of this frame (``cfg.pilots`` of them, equalised with the
+        frame's gain; :mod:`edge_emulator.channels.pilots`): how the server estimates the link's
+        SNR, analog or digital."""
         return received_pilots(int(self.cfg.pilots), self.snr_db, self.noise, self.block_gains(frame))
 
     def process(self, frame: int, view: torch.Tensor, label: int | None = None,

@@ -19,16 +19,19 @@
   decoder of its version; a view made by another encoder version is zeroed (the frame counts as
   mismatched), never decoded across versions. Old decoders are kept until no open frame needs
   them.
-* **SNR.** Each device's link SNR is estimated from the received power: the compressor sends
-  unit average power per sample, so ``E|z_hat|^2 = 1 + sigma^2`` and
-  ``SNR_est = -10 log10(P_rx - 1)``. ``P_rx`` is a trimmed mean of the per-view powers over a
+* **SNR.** Each device's link SNR is estimated from the frame's received pilot symbols
+  (``pilots``, :mod:`edge_emulator.channels.pilots`): ``P_rx = 1 + N0_hat`` and
+  ``SNR_est = -10 log10(P_rx - 1)``. ``P_rx`` is a trimmed mean of the per-view values over a
   sliding window (robust to outliers), the estimate clamped into ``[min_snr_db, max_snr_db]``
-  (-20 .. 40 dB); a view whose power no link within that range can produce (beyond 4 x (1 +
-  10^2)) is left out of the estimate and counted (``snr_outliers``). The digital link's
-  output is demodulated and de-quantised, so its power says nothing about the noise: there the
-  estimate comes from the frame's received pilot symbols (``pilots``,
-  :mod:`edge_emulator.channels.pilots`): ``P_rx = 1 + N0_hat``, the same window and formula; a
-  view without pilots adds nothing, one with malformed pilots is refused (``bad_pilots``).
+  (-20 .. 40 dB); a view whose value no link within that range can produce (beyond 4 x (1 +
+  10^2)) is left out of the estimate and counted (``snr_outliers``); one with malformed pilots
+  is refused (``bad_pilots``). A view without pilots (an older device): on an analog link its
+  received power per sample (the compressor sends unit average power, ``E|z_hat|^2 = 1 +
+  sigma^2``), on a digital one nothing (its output is demodulated and de-quantised: its power
+  says nothing about the noise). The pilots are what makes a good link measurable: the power's
+  cross term ``2 <z, n> / a_out`` has a standard deviation of ``2 sigma / sqrt(a_out)``, larger
+  than ``sigma^2`` itself above ``10 log10(a_out / 4)`` dB (11 dB at ``a_out = 51``), while the
+  pilots' relative error is ``1 / sqrt(n)`` at any SNR.
 * **Health.** Label-free signals of the predictions of the current version over a sliding
   window (:mod:`.health`): mean confidence, entropy, the share above the KD mask threshold and a
   feature MMD against the version's reference (captured from its first window), in ``status()``
@@ -291,10 +294,8 @@ class ServerCore:
         a = self.a_out_of(m.version)
         if len(z) != a:
             raise WireError("wrong_shape", f"z has shape [{len(z)}], expected [{a}] (version {m.version})")
-        if not self.digital:
-            return m, power / a  # per sample: 1 + the link's noise power
-        if m.pilots is None:
-            return m, None  # (an older device: no estimate from this view)
+        if m.pilots is None:  # (an older device) analog: per sample 1 + the noise power; digital: none
+            return m, (None if self.digital else power / a)
         try:
             return m, 1.0 + pilot_noise_power(m.pilots)
         except ValueError as exc:
