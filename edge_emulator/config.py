@@ -16,8 +16,8 @@ BACKBONES = ("resnet18", "resnet34", "resnet50", "mobilenet_v2")
 CHANNELS = ("analog", "digital")
 #: complete target samples the adaptation service collects before it adapts (`adapter`, `up`)
 DEFAULT_ADAPT_AFTER = 80
-#: the adaptation service's n_b: it adapts on tens of collected samples, where the dsan preset's 32
-#: leaves a few steps an epoch (measured: tests/test_emulator.py's run loses accuracy with 32)
+#: the adaptation service's n_b: the paper's (Table II: batch size 16);
+#: the dsan preset's 32 would leave a few steps an epoch on tens of collected samples
 SERVICE_BATCH_SIZE = 16
 #: the SNR (dB) a source model is trained at unless told (`train`, `adapt`, `up`, the experiments)
 DEFAULT_SNR_SOURCE = 5.0

@@ -211,7 +211,7 @@ def adapter(
     snr_target: SnrTargetOpt = None,
     adapt_epochs: AdaptEpochsOpt = None,
     finetune_epochs: FinetuneEpochsOpt = None,
-    batch_size: int = typer.Option(SERVICE_BATCH_SIZE, "--batch-size", help="n_b of the service's DASEIN (it adapts on tens of samples: 16, not the dsan preset's 32)"),
+    batch_size: int = typer.Option(SERVICE_BATCH_SIZE, "--batch-size", help="n_b of the service's DASEIN (the paper's 16, not the dsan preset's 32: it adapts on tens of samples)"),
     seed: int = typer.Option(0, "--seed"),
     view_dropout: ViewDropoutOpt = DEFAULT_VIEW_DROPOUT,
     margin: Optional[float] = typer.Option(None, "--margin", help="Commit the switch this many seconds ahead of the devices (plus their measured clock lead); default: 4 x the transport p90 the server measures, at least 0.1 s, 0.5 s until measured"),
