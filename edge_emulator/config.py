@@ -19,6 +19,10 @@ DEFAULT_ADAPT_AFTER = 80
 #: the adaptation service's n_b: the paper's (Table II: batch size 16);
 #: the dsan preset's 32 would leave a few steps an epoch on tens of collected samples
 SERVICE_BATCH_SIZE = 16
+#: the adaptation service's step-1 seeds whose DASEIN step-1 models all teach step 2 as one
+#: ensemble: 1, the paper's one model and the a priori choice (adapter/dasein.py: what 3 measured;
+#: that measurement read target labels, so it does not set this default)
+TEACHER_ENSEMBLE = 1
 #: the SNR (dB) a source model is trained at unless told (`train`, `adapt`, `up`, the experiments)
 DEFAULT_SNR_SOURCE = 5.0
 #: view dropout of the emulator's models (`up`, `adapter`, `demo`; models/view_dropout.py): each

@@ -242,3 +242,67 @@ def test_adapt_cli_refuses_unknown_choices(builtin_small, tmp_path, opt, value):
 
 def test_registry_has_the_methods():
     assert {"test-d", "dann", "dasein-s1", "dasein", "sc-da"} <= set(METHODS)
+
+
+# --------------------------------------------------------------------------- ensemble teachers
+def test_an_ensemble_teacher_is_the_log_of_its_members_mean_probabilities():
+    """step2's ensemble prediction against a brute-force evaluation: per sample,
+    log((1 / T) sum_j softmax(l_j))."""
+    from edge_emulator.adapt.methods import ensemble_log_probs
+
+    logits = torch.randn(3, 5, C, dtype=torch.float64) * 3
+    out = ensemble_log_probs(logits)
+    assert out.shape == (1, 5, C)
+    for i in range(5):
+        p = sum(torch.softmax(logits[j, i], 0) for j in range(3)) / 3
+        assert torch.allclose(out[0, i].double(), torch.log(p), atol=1e-5)
+    assert torch.allclose(out[0].exp().sum(-1), torch.ones(5), atol=1e-5)
+
+
+def test_step2_with_an_ensemble_trains_one_student_from_its_first_teacher():
+    from edge_emulator.adapt.methods import Member, step2
+
+    src, tgt = _domains(n_s=48, n_t=40)
+    res = run_job(AdaptJob("dasein-s1", _sys(), _cfg(), seeds=3, snr_target=[5.0] * K), src, tgt)
+    teachers = [res.candidates[i].system for i in (1, 0, 2)]
+    before = [copy.deepcopy(t.state_dict()) for t in teachers]
+    mb = Member(_cfg(snr_target=[-10.0] * K), torch.arange(len(src)))
+    students, hists = step2(teachers, src, tgt, [mb], [-10.0] * K, ensemble=True)
+    assert len(students) == 1 and len(hists[0]) == 1 and students[0].cfg.snr_db == [-10.0] * K
+    for t, b in zip(teachers, before):  # the teachers are frozen
+        assert all(torch.equal(v, b[k]) for k, v in t.state_dict().items())
+    # the student started from the first teacher (one epoch moves it a little, not to another one)
+    d = [sum(float((students[0].state_dict()[k] - v).abs().sum()) for k, v in t.state_dict().items()
+             if v.is_floating_point()) for t in teachers]
+    assert d[0] == min(d), d
+    with pytest.raises(ValueError, match="ensemble"):
+        step2(teachers, src, tgt, [mb, mb], [-10.0] * K, ensemble=True)
+
+
+def test_the_service_distils_its_uda_step1_models_as_one_ensemble():
+    """adapt_system(ensemble=2): 2 seeds of every lambda_uda > 0 point of the grid teach (the
+    source-only lambda 0 is not trained), the student starts from the best by the label-free
+    validator, and kd_system takes the same list as its teacher."""
+    from edge_emulator.adapter.dasein import adapt_system, ensemble_members, kd_system
+    from edge_emulator.models import EdgeInferenceSystem
+
+    src, tgt = _domains(n_s=48, n_t=40)
+    system = EdgeInferenceSystem(_sys())
+    over = {"epochs": 1, "finetune_epochs": 1, "batch_size": 16}
+    new, hist = adapt_system(system, src, tgt.x, snr_target=[-5.0] * K, keep_teacher=True, ensemble=2, **over)
+    teachers = hist["teacher"]
+    assert hist["teacher_ensemble"] == len(teachers) == 6 and hist["candidates"] == 6
+    assert new.cfg.snr_db == [-5.0] * K and all(t.cfg.snr_db == system.cfg.snr_db for t in teachers)
+    assert [r["stage"] for r in hist["epochs"]] == ["s2"]
+    kd, h2 = kd_system(teachers, src, tgt.x, snr_target=[-12.0] * K, **over)
+    assert h2["teacher_ensemble"] == 6 and kd.cfg.snr_db == [-12.0] * K
+    one, h1 = adapt_system(system, src, tgt.x, snr_target=[-5.0] * K, keep_teacher=True, **over)
+    assert len(h1["teacher"]) == 1 and "teacher_ensemble" not in h1
+
+    class C_:  # ensemble_members on stand-ins: lambda 0 out, best score first
+        def __init__(self, lam, im):
+            self.cfg, self.scores = _cfg(lambda_uda=lam), {"im": im}
+
+    got = ensemble_members([C_(0.0, 9.0), C_(0.1, 1.0), C_(1.0, 2.0), C_(0.5, float("nan"))], "im")
+    assert [c.cfg.lambda_uda for c in got] == [1.0, 0.1, 0.5]
+    assert [c.cfg.lambda_uda for c in ensemble_members([C_(0.0, 1.0)], "im")] == [0.0]

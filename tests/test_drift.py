@@ -436,7 +436,8 @@ def test_the_adaptation_service_runs_channel_domain_and_larger_cr_rounds_by_itse
     clock = FrameClock(fps=10.0, t0=time.time() - 100.0)
     drift = DriftConfig(snr_hold_s=0.0, snr_calib=3, snr_settle=2, domain_hold_s=0.0)
     kw = dict(key=KEY, rejects=RejectCounter(), adapt_after=6, clock=clock, drift=drift,
-              cr_policy=CrPolicy(boost_cr=0.5), adapt_kw={"epochs": 1, "finetune_epochs": 1, "batch_size": 4})
+              cr_policy=CrPolicy(boost_cr=0.5), adapt_kw={"epochs": 1, "finetune_epochs": 1, "batch_size": 4},
+              teacher_ensemble=2)
     core = AdapterCore(system, src, tmp_path / "state", **kw)
     rng = np.random.default_rng(0)
     now_frame = clock.frame_at(time.time())
@@ -509,7 +510,8 @@ def test_the_adaptation_service_runs_channel_domain_and_larger_cr_rounds_by_itse
     again = AdapterCore(system, src, tmp_path / "state", **kw)  # a restart keeps the rounds and the teacher
     try:
         assert [r["number"] for r in again.st["rounds"]] == [1, 2, 3, 4, 5] and again.live_cr() == 0.5
-        assert again.teacher is not system and again.teacher.cfg.a_out == 16
+        # the teacher: the ensemble of 2 seeds x the grid's 3 UDA points (lambda_uda 0.1, 0.5, 1)
+        assert len(again.teacher) == 6 and all(t is not system and t.cfg.a_out == 16 for t in again.teacher)
     finally:
         again.close()
 

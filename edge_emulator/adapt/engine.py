@@ -58,6 +58,7 @@ class Step(NamedTuple):
     z_t: Tensor
     y_s: Tensor  # [M, B]
     x_t: Tensor  # [M, K, B, a_in] target features, device-major (what a teacher sees: StackedHeads' layout)
+    idx_t: Tensor | None = None  # [M, B] the target batch's indices into the target set
 
 
 # loss(step) -> (per-model loss [M], {name: per-model detached value [M]})
@@ -180,7 +181,7 @@ def train_stacked(heads: StackedHeads, source, target: UnlabeledSet, *, pools: S
                 x_t = _extract(extractor, target.batch(idx_t[t, 0]).to(device))
                 h = torch.cat([x_s, x_t], 1).transpose(1, 2)
             logits, z_hat = heads(h, nv, noise_gens, prepared=extractor is None)
-            step = Step(e, logits[:, :bs], logits[:, bs:], z_hat[:, :bs], z_hat[:, bs:], y_s, h[:, :, bs:])
+            step = Step(e, logits[:, :bs], logits[:, bs:], z_hat[:, :bs], z_hat[:, bs:], y_s, h[:, :, bs:], idx_t[t])
             loss, parts = loss_fn(step)
             opt.zero_grad(set_to_none=True)
             loss.sum().backward()

@@ -176,25 +176,37 @@ def dann(system_cfg, source, target, members, *, context=None):
 
 
 def step2(teachers: Sequence[EdgeInferenceSystem], source, target, members: Sequence[Member],
-          snr_target: Sequence[float], *, context=None):
+          snr_target: Sequence[float], *, context=None, ensemble: bool = False):
     """Algorithm 2: the student (initialised from the step-1 model, links at the target SNR) learns
     L_2 = CE_src(student) + lambda_1 LMMD + lambda_2 masked-KD(student, teacher) on the target batch.
 
     The teacher is the step-1 model, frozen, its links at the source SNR; it labels the same
     target batch the student sees (softly, through the confidence mask epsilon). Each model's
     gradient norm is clipped to ``cfg.grad_clip_s2`` (see AdaptConfig: step 2 diverges at very
-    low SNR otherwise).
+    low SNR otherwise). Member ``i`` learns from teacher ``i``.
+
+    ``ensemble``: one member, and every teacher teaches it as one ensemble (Hinton et al. 2015
+    distil an ensemble into one model): the teacher's prediction is the mean of the teachers'
+    class probabilities, ``log p_tc = log mean_j softmax(logits_j)`` (log-probabilities are logits
+    to the KD loss), and the mask reads its confidence. The student starts from the first teacher.
+    The ensemble labels each target sample once, before training (one noise draw per teacher and
+    sample, links at the source SNR), not per batch: T teachers per batch would make a channel
+    round's KD take T times the teacher's share of the time.
     """
+    if (len(members) != 1 if ensemble else len(members) != len(teachers)) or not teachers:
+        raise ValueError("step 2: one member per teacher, or one member for an ensemble of teachers")
     e_f = members[0].cfg.e_f(teachers[0].cfg.channel)
     cfg = _check_shared(members, e_f)
-    students = [copy.deepcopy(t) for t in teachers]
+    students = [copy.deepcopy(t) for t in (teachers[:1] if ensemble else teachers)]
     for s in students:  # a new model, trained at the target SNR: its config records that SNR
         s.cfg = dataclasses.replace(s.cfg, snr_db=[float(v) for v in snr_target])
     teacher = with_link(StackedHeads(teachers), teachers[0].cfg).to(cfg.device).eval()
     for p in teacher.parameters():
         p.requires_grad_(False)
     t_noise = noise_of(teachers[0].cfg.snr_db, cfg.device)
-    t_gens = [torch.Generator().manual_seed(mb.cfg.seed + 2718281) for mb in members]
+    t_seeds = [members[0].cfg.seed + 7 * j for j in range(len(teachers))] if ensemble else [mb.cfg.seed for mb in members]
+    t_gens = [torch.Generator().manual_seed(s + 2718281) for s in t_seeds]  # one per teacher
+    soft = ensemble_labels(teacher, unlabeled(target).x.to(cfg.device), t_noise, t_gens) if ensemble else None
     lmmd = LMMDLoss(students[0].cfg.num_classes)
     kd = MaskedDistillationLoss(cfg.epsilon, cfg.kd_direction)
     lam1, lam2 = _lambdas(members, "lambda1").to(cfg.device), _lambdas(members, "lambda2").to(cfg.device)
@@ -203,7 +215,10 @@ def step2(teachers: Sequence[EdgeInferenceSystem], source, target, members: Sequ
         ce = source_ce(st)
         u = lmmd(st.z_s.flatten(2), st.z_t.flatten(2), st.y_s, torch.softmax(st.logits_t, -1))
         with torch.no_grad():
-            t_logits, _ = teacher(st.x_t, t_noise, t_gens)
+            if soft is not None:
+                t_logits = soft[st.idx_t.to(soft.device)]
+            else:
+                t_logits, _ = teacher(st.x_t, t_noise, t_gens)
         k = kd(st.logits_t, t_logits)
         return (ce + lam1 * u + lam2 * k,
                 {"ce": ce.detach(), "lmmd": u.detach(), "lmmd_estimate": lmmd.last_estimate, "kd": k.detach(),
@@ -212,6 +227,23 @@ def step2(teachers: Sequence[EdgeInferenceSystem], source, target, members: Sequ
     hists = _run(students, source, target, members, loss_fn, epochs=e_f, snr_db=snr_target, stage="s2",
                  context=context, grad_clip=cfg.grad_clip_s2, seed_offset=1000003)
     return students, hists
+
+
+@torch.no_grad()
+def ensemble_labels(teacher: StackedHeads, x: Tensor, noise_var: Tensor, gens, chunk: int = 256) -> Tensor:
+    """The ensemble ``teacher``'s log-probabilities of every target sample ``x [N, K, a_in]``:
+    ``[N, C]`` (:func:`ensemble_log_probs` of its T models, chunk by chunk)."""
+    out = []
+    for i in range(0, x.shape[0], chunk):
+        h = x[i:i + chunk].transpose(0, 1).unsqueeze(0)  # device-major [1, K, n, a_in]
+        logits, _ = teacher(h.expand(teacher.num_models, *h.shape[1:]), noise_var, gens)
+        out.append(ensemble_log_probs(logits)[0])
+    return torch.cat(out)
+
+
+def ensemble_log_probs(logits: Tensor) -> Tensor:
+    """``[T, n, C]`` logits of T models -> ``[1, n, C]``: the log of their mean class probabilities."""
+    return torch.log(torch.softmax(logits.float(), -1).mean(0, keepdim=True).clamp_min(1e-12))
 
 
 def noise_of(snr_db, device) -> Tensor:

@@ -125,6 +125,7 @@ def _write_bytes_atomic(path: Path, data: bytes) -> None:
 class AdapterCore:
     def __init__(self, system: EdgeInferenceSystem, source: FeatureSet, state_dir: Path, *, key: bytes, rejects,
                  adapt_after: int = DEFAULT_ADAPT_AFTER, snr_target: list[float] | None = None, adapt_kw: dict | None = None,
+                 teacher_ensemble: int = 1,
                  fsync: bool = True, clock: FrameClock | None = None, frame_window_s: float = 30.0,
                  max_samples: int | None = None, max_incomplete: int = 1024,
                  incomplete_max_age_s: float = 120.0, system_id: str = "default",
@@ -143,6 +144,7 @@ class AdapterCore:
         self.adapt_after = int(adapt_after)
         self.snr_target_cfg = snr_target
         self.adapt_kw = dict(adapt_kw or {})
+        self.teacher_ensemble = int(teacher_ensemble)  # step-1 seeds that teach step 2 (adapter/dasein.py)
         self.fsync = bool(fsync)
         # continuous adaptation: off unless given (one round, as before); the process turns it on
         self.drift = drift if drift is not None else DriftConfig(enabled=False)
@@ -648,21 +650,25 @@ class AdapterCore:
     def _teacher_path(self, v: int) -> Path:
         return self.state_dir / "models" / f"teacher-v{v}.pt"
 
-    def _load_teacher(self, v: int) -> EdgeInferenceSystem:
-        """The live version's teacher (its step-1 model at the source SNR; the checkpoint's
-        system for version 0, or when its file is lost)."""
+    def _load_teacher(self, v: int) -> list[EdgeInferenceSystem]:
+        """The live version's teacher: its step-1 model or models (an ensemble) at the source SNR;
+        the checkpoint's system for version 0, or when its file is lost."""
         from ..config import SystemConfig
 
         p = self._teacher_path(v)
         if v and p.exists():
             try:
                 d = torch.load(p, map_location="cpu", weights_only=True)
-                t = EdgeInferenceSystem(SystemConfig.from_dict(json.loads(d["cfg"])))
-                t.load_state_dict(d["state"], strict=False)
-                return t.eval()
+                cfg = SystemConfig.from_dict(json.loads(d["cfg"]))
+                out = []
+                for state in d.get("states") or [d["state"]]:  # (one "state": a state before ensembles)
+                    t = EdgeInferenceSystem(cfg)
+                    t.load_state_dict(state, strict=False)
+                    out.append(t.eval())
+                return out
             except Exception as exc:  # noqa: BLE001 - the checkpoint's system is the fallback
                 log.warning("teacher of version %d unreadable (%s): the checkpoint's system teaches", v, exc)
-        return self.system
+        return [self.system]
 
     def _reference_path(self, v: int) -> Path:
         return self.state_dir / "models" / f"reference-v{v}.npy"
@@ -691,12 +697,12 @@ class AdapterCore:
         np.save(tmp, np.ascontiguousarray(x, np.float16), allow_pickle=False)
         os.replace(tmp, p)
 
-    def _save_teacher(self, v: int, teacher: EdgeInferenceSystem) -> None:
+    def _save_teacher(self, v: int, teachers: list[EdgeInferenceSystem]) -> None:
         p = self._teacher_path(v)
         p.parent.mkdir(parents=True, exist_ok=True)
         tmp = p.with_name(p.name + ".tmp")
-        state = {n: t for n, t in teacher.state_dict().items() if not n.startswith("extractor.")}
-        torch.save({"cfg": json.dumps(teacher.cfg.to_dict()), "state": state}, tmp)
+        states = [{n: t for n, t in m.state_dict().items() if not n.startswith("extractor.")} for m in teachers]
+        torch.save({"cfg": json.dumps(teachers[0].cfg.to_dict()), "states": states}, tmp)
         os.replace(tmp, p)
 
     def target_snr(self) -> tuple[list[float], str]:
@@ -744,7 +750,8 @@ class AdapterCore:
             hist["teacher"] = self.teacher
         else:
             new, hist = adapt_system(self.system, self.source, xt, snr_target=snr, on_epoch=prog, keep_teacher=True,
-                                     cr=None if cr == self.cfg.cr else cr, **self.adapt_kw)
+                                     cr=None if cr == self.cfg.cr else cr, ensemble=self.teacher_ensemble,
+                                     **self.adapt_kw)
         hist.update(snr_target=snr, snr_target_source=where, n_target=len(frames), cr=cr, a_out=new.cfg.a_out)
         return new, hist
 

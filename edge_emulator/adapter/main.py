@@ -37,7 +37,7 @@ from typing import Any
 
 import zenoh
 
-from ..config import DEFAULT_ADAPT_AFTER, DEFAULT_VIEW_DROPOUT, SERVICE_BATCH_SIZE
+from ..config import DEFAULT_ADAPT_AFTER, DEFAULT_VIEW_DROPOUT, SERVICE_BATCH_SIZE, TEACHER_ENSEMBLE
 from ..transport import KeySpace, ZenohConfig, device_index, encode, load_key, publish_bundle, safe_callback
 from ..emulator.common import FrameClock, ProcessRuntime, limit_threads
 from ..emulator.net import AliveTracker, block_publisher
@@ -62,6 +62,7 @@ class AdapterOptions:
     finetune_epochs: int | None = None
     batch_size: int = SERVICE_BATCH_SIZE
     seed: int = 0
+    teacher_ensemble: int = TEACHER_ENSEMBLE  # step-1 seeds whose models teach step 2 together (1: one model)
     view_dropout: float = DEFAULT_VIEW_DROPOUT  # every round trains with views dropped at this rate
     margin_s: float | None = None  # None: sized from the measured transport latency (AdapterCore.propagation_margin)
     ack_timeout_s: float = 60.0
@@ -143,7 +144,7 @@ def run_adapter(o: AdapterOptions) -> dict[str, Any]:
                        snr_target=o.snr_target, fsync=o.fsync,
                        clock=FrameClock(o.fps, o.t0) if o.fps is not None else None, frame_window_s=o.frame_window_s,
                        adapt_kw={"epochs": o.epochs, "finetune_epochs": o.finetune_epochs,
-                                 "batch_size": o.batch_size, "seed": o.seed},
+                                 "batch_size": o.batch_size, "seed": o.seed}, teacher_ensemble=o.teacher_ensemble,
                        drift=o.drift, cr_policy=o.cr_policy)
     K = core.K
     train_box: dict[str, Any] = {}

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from ..config import SERVICE_BATCH_SIZE
+from ..config import SERVICE_BATCH_SIZE, TEACHER_ENSEMBLE
 from ._app import app, console, err_console, friendly, print_table, setup_logging
 from .dashboard import DEFAULT_DASHBOARD_PORT, DashboardHostOpt, DashboardPortOpt, up_dashboard
 from .options import (DEFAULT_ADAPT_AFTER, DEFAULT_BACKBONE, DEFAULT_SNR_SOURCE, DEFAULT_SOURCE_EPOCHS,
@@ -213,6 +213,7 @@ def adapter(
     finetune_epochs: FinetuneEpochsOpt = None,
     batch_size: int = typer.Option(SERVICE_BATCH_SIZE, "--batch-size", help="n_b of the service's DASEIN (the paper's 16, not the dsan preset's 32: it adapts on tens of samples)"),
     seed: int = typer.Option(0, "--seed"),
+    teacher_ensemble: int = typer.Option(TEACHER_ENSEMBLE, "--teacher-ensemble", help="Step-1 seeds whose DASEIN models all teach step 2 as one ensemble (1: the selected model alone; docs/adapter.md)"),
     view_dropout: ViewDropoutOpt = DEFAULT_VIEW_DROPOUT,
     margin: Optional[float] = typer.Option(None, "--margin", help="Commit the switch this many seconds ahead of the devices (plus their measured clock lead); default: 4 x the transport p90 the server measures, at least 0.1 s, 0.5 s until measured"),
     ack_timeout: float = typer.Option(60.0, "--ack-timeout", help="Fail a rollout that a party does not acknowledge within this many seconds"),
@@ -246,6 +247,8 @@ def adapter(
         raise ConfigError(f"--adapt-after must be >= 1, got {adapt_after}")
     if not ack_timeout > 0:
         raise ConfigError(f"--ack-timeout must be > 0, got {ack_timeout}")
+    if not 1 <= teacher_ensemble <= 8:
+        raise ConfigError(f"--teacher-ensemble must be within 1..8, got {teacher_ensemble}")
     AdaptConfig.from_preset(DEFAULT_PRESET, epochs=adapt_epochs, finetune_epochs=finetune_epochs,
                             batch_size=batch_size).validate()
     if margin is not None and not 0 < margin <= 10:
@@ -267,7 +270,8 @@ def adapter(
     run_adapter(AdapterOptions(checkpoint=checkpoint, connect=list(peer.connect or []), state_dir=state_dir,
                                system=proc.system, key=peer.key, key_file=peer.key_file, adapt_after=adapt_after,
                                snr_target=snr_t, epochs=adapt_epochs, finetune_epochs=finetune_epochs,
-                               batch_size=batch_size, seed=seed, view_dropout=view_dropout, margin_s=margin, parent_pid=proc.parent_pid,
+                               batch_size=batch_size, seed=seed, teacher_ensemble=teacher_ensemble, view_dropout=view_dropout,
+                               margin_s=margin, parent_pid=proc.parent_pid,
                                stats=peer.stats, insecure_dev_key=peer.insecure_dev_key, data=data,
                                fsync=not no_fsync, fps=fps, t0=t0, frame_window_s=frame_window,
                                ack_timeout_s=ack_timeout, drift=drift_cfg, cr_policy=policy))
@@ -344,6 +348,7 @@ def up(
     replay_procs: Optional[int] = typer.Option(None, "--replay-procs", help="With --replay: processes hosting the K devices (default: one per 32)"),
     scenario: Optional[str] = typer.Option(None, "--scenario", help=SCENARIO_HELP),
     seed: int = typer.Option(0, "--seed"),
+    teacher_ensemble: int = typer.Option(TEACHER_ENSEMBLE, "--teacher-ensemble", help="The adapter's --teacher-ensemble"),
     view_dropout: ViewDropoutOpt = DEFAULT_VIEW_DROPOUT,
     verbose: VerboseOpt = False,
 ) -> None:
@@ -358,7 +363,8 @@ def up(
                      source_epochs=source_epochs, snr_source=snr_source, max_per_class=max_per_class,
                      builtin_per_class=builtin_per_class, adapt_epochs=adapt_epochs, finetune_epochs=finetune_epochs,
                      deadline_ms=deadline_ms, port=port, system=system, live=live, seed=seed, verbose=verbose,
-                     replay=replay, replay_procs=replay_procs, view_dropout=view_dropout, scenario=scenario)
+                     replay=replay, replay_procs=replay_procs, view_dropout=view_dropout, scenario=scenario,
+                     teacher_ensemble=teacher_ensemble)
     opts = scenario_options(opts, _explicit(ctx, SCENARIO_FIELDS))
     check_options(opts)  # before the dashboard and any training
     say = lambda s: console.print(s, highlight=False)  # noqa: E731

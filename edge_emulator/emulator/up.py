@@ -71,6 +71,7 @@ class UpOptions:
     # adaptation (None: the preset's, as in `edge-emu adapt`)
     adapt_epochs: int | None = None
     finetune_epochs: int | None = None
+    teacher_ensemble: int = 1  # the adapter's --teacher-ensemble (config.TEACHER_ENSEMBLE)
     # processes
     deadline_ms: float = 500.0
     offer_every: int = 1
@@ -245,6 +246,8 @@ def check_options(o: UpOptions) -> dict[str, list[float] | None]:
 
     if o.devices < 1:
         raise ConfigError(f"--devices must be >= 1, got {o.devices}")
+    if not 1 <= o.teacher_ensemble <= 8:
+        raise ConfigError(f"--teacher-ensemble must be within 1..8, got {o.teacher_ensemble}")
     for name, v in (("--fps", o.fps), ("--duration", o.duration)):
         if not v > 0:
             raise ConfigError(f"{name} must be > 0, got {v}")
@@ -374,6 +377,7 @@ def run_up(o: UpOptions, say=print, listener=None, rejects=None) -> dict[str, An
                          *common])
         ad_args = ["adapter", "--checkpoint", str(ckpt), "--state-dir", str(state_dir),
                    "--adapt-after", str(o.adapt_after), "--seed", str(o.seed), "--view-dropout", f"{o.view_dropout:g}",
+                   "--teacher-ensemble", str(o.teacher_ensemble),
                    "--stats", str(stats_dir / "adapter.json"), *data_args, *common]
         for flag, v in (("--adapt-epochs", o.adapt_epochs), ("--finetune-epochs", o.finetune_epochs)):
             ad_args += [flag, str(v)] if v is not None else []
