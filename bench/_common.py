@@ -160,6 +160,19 @@ def make_checkpoint(out: Path, *, num_devices: int = 4, backbone: str = "resnet1
     return save_checkpoint(Path(out), EdgeInferenceSystem(cfg), extra=extra, seed=seed)
 
 
+def cached_domains(checkpoint: Path, data: str, domains: Sequence[str]):
+    """A checkpoint's system (its extractor dropped) and the cached backbone features of
+    ``domains`` of ``data`` (``{domain: FeatureSet}``, extracted once into the feature cache)."""
+    from edge_emulator.checkpoint import load_checkpoint
+    from edge_emulator.pipeline import Extractor, domain_features, open_dataset
+
+    system, meta = load_checkpoint(checkpoint, with_extractor=True)
+    ex = Extractor(system.extractor, system.cfg.backbone, system.cfg.weights, meta.get("weights_identity", ""))
+    fs = domain_features(open_dataset(data), list(domains), ex, system.cfg, show_progress=False)
+    system.extractor = None
+    return system, fs
+
+
 def child_env(**extra: str) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")

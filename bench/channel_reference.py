@@ -21,14 +21,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _common import cached_domains  # noqa: E402
 from edge_emulator.adapt.job import accuracy_draws  # noqa: E402
 from edge_emulator.adapter.dasein import kd_system  # noqa: E402
-from edge_emulator.checkpoint import load_checkpoint  # noqa: E402
 from edge_emulator.config import SERVICE_BATCH_SIZE, SystemConfig  # noqa: E402
 from edge_emulator.models import EdgeInferenceSystem  # noqa: E402
-from edge_emulator.pipeline import Extractor, domain_features, open_dataset  # noqa: E402
 
 
 def teachers_of(state_dir: Path, version: int) -> list[EdgeInferenceSystem]:
@@ -57,9 +56,7 @@ def main() -> None:
     if not rounds:
         raise SystemExit(f"{a.state_dir}: no committed channel round")
     v, snr = rounds[0]["version"], rounds[0]["inputs"]["snr_db"]
-    system, meta = load_checkpoint(a.checkpoint, with_extractor=True)
-    ex = Extractor(system.extractor, system.cfg.backbone, system.cfg.weights, meta.get("weights_identity", ""))
-    fs = domain_features(open_dataset(a.data), [a.source, a.target], ex, system.cfg, show_progress=False)
+    _, fs = cached_domains(a.checkpoint, a.data, [a.source, a.target])
     src, tgt = fs[a.source], fs[a.target]
     teachers = teachers_of(a.state_dir, v)
     accs = []

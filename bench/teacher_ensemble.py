@@ -23,13 +23,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _common import cached_domains  # noqa: E402
 from edge_emulator.adapt.job import accuracy_draws  # noqa: E402
 from edge_emulator.adapter.dasein import adapt_system, kd_system  # noqa: E402
-from edge_emulator.checkpoint import load_checkpoint  # noqa: E402
 from edge_emulator.config import DEFAULT_VIEW_DROPOUT, SERVICE_BATCH_SIZE, parse_snr  # noqa: E402
-from edge_emulator.pipeline import Extractor, domain_features, open_dataset  # noqa: E402
 
 
 def ints(text: str) -> list[int]:
@@ -64,12 +63,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     torch.set_num_threads(1)
-    system, meta = load_checkpoint(a.checkpoint, with_extractor=True)
+    system, fs = cached_domains(a.checkpoint, a.data, [a.source, a.target])
     system.set_view_dropout(DEFAULT_VIEW_DROPOUT)  # the service trains every round with it
     fade = parse_snr(a.fade, system.cfg.num_devices)
-    ex = Extractor(system.extractor, system.cfg.backbone, system.cfg.weights, meta.get("weights_identity", ""))
-    fs = domain_features(open_dataset(a.data), [a.source, a.target], ex, system.cfg, show_progress=False)
-    system.extractor = None
     rows = []
     print(f"{'samples':>7} {'subset':>6} {'N':>2} {'round %':>8} {'KD %':>6} {'round s':>8} {'KD s':>5}")
     for n in a.samples:
