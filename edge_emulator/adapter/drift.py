@@ -19,10 +19,11 @@ the standard deviation of those ``calib`` estimates (no link is judged before th
 beyond for ``hold_s`` seconds *and* its last ``settle`` estimates lie within ``settle_db`` of each
 other (the server's sliding window has turned over to the new level, so the round trains at the
 SNR the link is at, not at a value on the way). Estimates and references are judged capped at
-``ceiling_db`` (10 dB): above it the estimate ``-10 log10(P_rx - 1)`` rests on a small difference of
-powers (at 20 dB, a 1 % error of the received power is 2 dB), so a good link's noisy estimate
-would otherwise start rounds; and the paper's accuracy curves (Sec. IV-C) are flat above -5 dB, so
-a move between two levels above 10 dB is not a drift worth a round. ``threshold_db`` = 3 dB (a factor 2 in noise
+``ceiling_db`` (10 dB): the paper's accuracy curves (Sec. IV-C) are flat above -5 dB, so a move
+between two levels above 10 dB is not a drift worth a round; and a device without pilots is
+estimated from its received power, whose estimate ``-10 log10(P_rx - 1)`` rests on a small
+difference of powers there (at 20 dB a 1 % error of the received power is 2 dB: a good link's
+noisy estimate would otherwise start rounds; with pilots the error is about 0.5 dB at any SNR). ``threshold_db`` = 3 dB (a factor 2 in noise
 power) is a design choice, not from the paper (its accuracy-against-SNR curves, Sec. IV-C, change
 little above -5 dB and steeply below -10 dB).
 
