@@ -180,6 +180,8 @@ def no_work(monkeypatch):
     (["device", "--checkpoint", "/nonexistent", "--replay", "--ids", "5-2"], "bad range"),
     (["adapter", "--checkpoint", "/nonexistent", "--margin", "0"], "--margin must be within"),
     (["up", "--replay-procs", "2"], "--replay-procs needs --replay"),
+    (["up", "--teacher-ensemble", "0"], "--teacher-ensemble must be within 1..8"),
+    (["adapter", "--checkpoint", "/nonexistent", "--teacher-ensemble", "9"], "--teacher-ensemble must be within 1..8"),
     (["dashboard", "--connect", "127.0.0.1:7447"], "bad endpoint"),
 ])
 def test_every_option_is_checked_before_any_work(args, message, no_work, tmp_path):
