@@ -195,6 +195,8 @@ def step2(teachers: Sequence[EdgeInferenceSystem], source, target, members: Sequ
     """
     if (len(members) != 1 if ensemble else len(members) != len(teachers)) or not teachers:
         raise ValueError("step 2: one member per teacher, or one member for an ensemble of teachers")
+    if ensemble and getattr(target, "kind", "features") != "features":
+        raise ValueError("step 2: an ensemble teacher labels cached features (not images through a backbone)")
     e_f = members[0].cfg.e_f(teachers[0].cfg.channel)
     cfg = _check_shared(members, e_f)
     students = [copy.deepcopy(t) for t in (teachers[:1] if ensemble else teachers)]

@@ -72,7 +72,6 @@ def adapt_system(system: EdgeInferenceSystem, source: FeatureSet, target_x: torc
     from ..adapt import AdaptJob, run_job
     from ..adapt.config import DEFAULT_PRESET, DEFAULT_SELECT, AdaptConfig
     from ..adapt.job import DEFAULT_GRID
-    from ..adapt.methods import Member, step2
     from ..adapt.select import DEFAULT_VALIDATOR, parse_grid
 
     snr_target = [float(s) for s in snr_target]
@@ -109,15 +108,9 @@ def adapt_system(system: EdgeInferenceSystem, source: FeatureSet, target_x: torc
     history = {"implementation": "edge_emulator.adapt.run_job(method='dasein')", "selected": best.params,
                "scores": best.scores, "candidates": n_grid * int(ensemble)}
     if ens:
-        members = ensemble_members(result.candidates, job.select)
-        teachers = [c.system.eval() for c in members]
-        student, hists = step2(teachers, source, target,
-                               [Member(dataclasses.replace(members[0].cfg, snr_target=snr_target),
-                                       torch.arange(len(source)))],
-                               snr_target, context={"on_epoch": progress}, ensemble=True)
-        out, teacher = student[0], teachers
-        history.update(epochs=hists[0], implementation="edge_emulator.adapt.run_job(method='dasein-s1') + "
-                       "adapt.methods.step2 (ensemble teacher)", teacher_ensemble=len(teachers))
+        out, teacher, epochs = _distil_ensemble(result.candidates, job.select, source, target, snr_target, progress)
+        history.update(epochs=epochs, implementation="edge_emulator.adapt.run_job(method='dasein-s1') + "
+                       "adapt.methods.step2 (ensemble teacher)", teacher_ensemble=len(teacher))
     else:
         out, teacher = best.system, ([best.teacher] if best.teacher is not None else None)
         history["epochs"] = best.history.get("epochs", [])
@@ -125,6 +118,18 @@ def adapt_system(system: EdgeInferenceSystem, source: FeatureSet, target_x: torc
     if keep_teacher and teacher is not None:
         history["teacher"] = [t.eval() for t in teacher]
     return out.eval(), history
+
+
+def _distil_ensemble(candidates, validator, source, target, snr_target, progress):
+    """Step 2 from the ensemble of :func:`ensemble_members`: (student, teachers, its epochs)."""
+    from ..adapt.methods import Member, step2
+
+    members = ensemble_members(candidates, validator)
+    teachers = [c.system.eval() for c in members]
+    member = Member(dataclasses.replace(members[0].cfg, snr_target=list(snr_target)), torch.arange(len(source)))
+    students, hists = step2(teachers, source, target, [member], snr_target, context={"on_epoch": progress},
+                            ensemble=True)
+    return students[0], teachers, hists[0]
 
 
 def ensemble_members(candidates: Sequence[Any], validator: str | None) -> list[Any]:
