@@ -17,7 +17,7 @@ step 2's teacher is the ensemble of all of them (Hinton et al. 2015 distil an en
 model; Lakshminarayanan et al. 2017 on ensembles as the robust alternative to one model). Why an
 option: on a few hundred samples the validator's pick is unreliable -- a diagnosis on photo ->
 art_painting (labels read for that report only, docs/adapter.md) found IM choosing the
-source-only candidate in 5 of 12 (seed, subset) pairs, 5-10 points below the UDA candidates; an
+source-only candidate in 5 of 12 (setting, seed) pairs, 2.7-11.2 points below the UDA ones; an
 average needs no pick. It costs about twice the step-1 time (3 seeds x 3 points instead of 1 x 4);
 its KD is no slower (the ensemble labels the samples once). Not the default: the measurement that
 favours it read target labels.
