@@ -44,3 +44,26 @@ def test_readme_is_short_and_keeps_its_sections():
     for heading in ("## Quickstart", "## Data layout", "## Commands", "## Headline results (PACS)", "## Documentation"):
         assert heading in text, heading
     assert "make demo" in text and "make test" in text
+
+
+def _table_rows(text: str, after: str) -> dict[str, str]:
+    """The task rows (``| src→tgt | ... |``) of the first Markdown table after the line ``after``."""
+    lines = text[text.index(after):].splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("| Task |"))
+    rows = {}
+    for ln in lines[start + 2:]:
+        if not ln.startswith("|"):
+            break
+        cells = [c.strip() for c in ln.strip("|").split("|")]
+        if "→" in cells[0]:
+            rows[cells[0]] = " | ".join(cells[1:])
+    return rows
+
+
+def test_headline_tables_copy_every_task_of_the_table_the_command_wrote():
+    """README's and docs/results' PACS tables are the 12 rows of table-issue7/table.md, none dropped."""
+    written = _table_rows((ROOT / "docs/results/table-issue7/table.md").read_text(), "## analog")
+    assert len(written) == 12
+    for md, after in ((ROOT / "README.md", "## Headline results (PACS)"),
+                      (ROOT / "docs/results/README.md", "## The table on the one adaptation job")):
+        assert _table_rows(md.read_text(), after) == written, md.name
