@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import logging
 import os
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -15,7 +14,7 @@ from typing import Any, Sequence
 import torch
 
 from .cache import FeatureCache, FeatureSet, select_samples
-from .config import SystemConfig, TrainConfig
+from .config import SystemConfig
 from .data import DatasetError, MultiDomainImageFolder
 from .models import EdgeInferenceSystem, build_extractor
 from .models.extractor import FEATURE_DIMS

@@ -25,7 +25,7 @@ import torch
 
 from edge_emulator.config import SystemConfig
 from edge_emulator.models import EdgeInferenceSystem
-from edge_emulator.transport import BundleRejected, RejectCounter, WireError, encode, pack_bundle
+from edge_emulator.transport import BundleRejected, RejectCounter, WireError, encode
 
 KEY = bytes(range(32))
 K, A_IN, C = 4, 32, 5

@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 
 from edge_emulator.config import ConfigError, SystemConfig
 from edge_emulator.models import EdgeInferenceSystem
-from edge_emulator.models.view_dropout import (MISSING_VIEW_VALUE, ViewDropout, drop_views, expected_drop_rate,
-                                               mask_of, missing_sets, sample_dropped)
+from edge_emulator.models.view_dropout import (MISSING_VIEW_VALUE, ViewDropout, expected_drop_rate, mask_of,
+                                               missing_sets)
 
 K, A_IN, C = 4, 32, 5
 

@@ -10,7 +10,7 @@ import typer
 
 from ._app import app, console, friendly, note, print_table, setup_logging
 from .options import Link, value
-from .options import (CSI, DEFAULT_SNR_SOURCE, DEFAULT_SOURCE_EPOCHS, BitsOpt, CacheDirOpt, Channel, ChannelOpt, CrOpt, DataOpt, Fading,
+from .options import (DEFAULT_SNR_SOURCE, DEFAULT_SOURCE_EPOCHS, BitsOpt, CacheDirOpt, Channel, ChannelOpt, CrOpt, DataOpt,
                       Features, Interp, KOpt, LinkSnrOpt, MaxPerClassOpt, Modulation, SeedOpt, SnrSourceOpt,
                       SourceEpochsOpt, VerboseOpt, ViewDropoutOpt, takes)
 

@@ -199,7 +199,6 @@ def plot_timeline(path: Path, wins: list[dict], samples: list[dict], fired: list
                         xytext=(0, 5), ha="center", fontsize=7, color="tab:blue")
     a1.set_ylabel("accuracy (%)")
     a1.set_ylim(0, 105)
-    t = [s["t"] for s in samples]
     K = len(samples[0]["snr_set"]) if samples else 0
     cmap = plt.get_cmap("tab10")
     for k in range(K):

@@ -10,10 +10,9 @@ import torch
 
 from ..channels.link import link_overrides, link_record
 from ..checkpoint import save_checkpoint
-from ..config import ConfigError, SystemConfig, TrainConfig, write_json
-from ..data import DatasetError
+from ..config import SystemConfig, TrainConfig, write_json
 from ..models.extractor import resolve_weights
-from ..pipeline import (Extractor, build_system, check_domain, configure_torch, default_source, domain_features,
+from ..pipeline import (build_system, check_domain, configure_torch, default_source, domain_features,
                         domain_views, make_extractor, open_dataset, split_source)
 from ..progress import progress_bar
 from .loop import accuracy
