@@ -306,3 +306,26 @@ def test_the_service_distils_its_uda_step1_models_as_one_ensemble():
     got = ensemble_members([C_(0.0, 9.0), C_(0.1, 1.0), C_(1.0, 2.0), C_(0.5, float("nan"))], "im")
     assert [c.cfg.lambda_uda for c in got] == [1.0, 0.1, 0.5]
     assert [c.cfg.lambda_uda for c in ensemble_members([C_(0.0, 1.0)], "im")] == [0.0]
+
+
+def test_finetuned_candidates_train_alone_each_on_its_own_copy_of_the_backbone():
+    """Under --finetune-backbone every candidate is its own group, and each group gets a fresh copy
+    of the pretrained backbone (the next candidate must not start from the previous one's weights)."""
+    from types import SimpleNamespace
+
+    from edge_emulator.adapt.job import _groups, _own_backbone
+
+    def cand(ft):
+        return SimpleNamespace(cfg=SimpleNamespace(finetune_backbone=ft))
+
+    key = lambda c: ("same schedule",)  # noqa: E731
+    assert [len(g) for g in _groups([cand(False)] * 3, key)] == [3]
+    ft = [cand(True) for _ in range(3)]
+    groups = _groups(ft, key)
+    assert [len(g) for g in groups] == [1, 1, 1]
+    backbone = torch.nn.Linear(2, 2)
+    ctx = {"extractor": backbone, "out": "x"}
+    copies = [_own_backbone(ctx, g)["extractor"] for g in groups]
+    assert all(c is not backbone for c in copies) and len({id(c) for c in copies}) == 3
+    assert all(torch.equal(c.weight, backbone.weight) for c in copies)
+    assert _own_backbone(ctx, [cand(False)]) is ctx

@@ -82,6 +82,24 @@ def test_finetune_backbone_end_to_end_on_a_tiny_slice(builtin_small, tmp_path):
     assert r.exit_code == 0, r.output
 
 
+
+@pytest.mark.parametrize("method", ["test-d", "dann", "dasein-s1", "dasein"])
+def test_adapt_finetunes_the_backbone_for_every_method(method, builtin_small, tmp_path):
+    """``adapt --finetune-backbone`` trains E_SRE with the heads for each method, with the default
+    ``--select auto`` grid: each candidate alone, on its own copy of the backbone (it used to stop
+    with an internal error, the engine stacking one model only; and DANN built its systems without
+    the backbone)."""
+    r = runner.invoke(app, ["adapt", "--method", method, "--data", str(builtin_small), "--source", "render",
+                            "--target", "clutter", "--backbone", "resnet18", "--weights", "none",
+                            "--adapt-epochs", "1", "--batch-size", "4", "--max-per-class", "2",
+                            "--finetune-backbone", "--finetune-epochs", "1", "--eval-draws", "1",
+                            "--out", str(tmp_path / method)])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / method / "extractor.safetensors").is_file()
+    m = json.loads((tmp_path / method / "metrics.json").read_text())
+    assert len(m["candidates"]) == (4 if method.startswith("dasein") else 1)
+
+
 BAD = [
     (["train", "--data", "/nonexistent/dir"], "does not exist"),
     (["train", "--source", "mars"], "unknown domain"),

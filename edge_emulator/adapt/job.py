@@ -147,24 +147,35 @@ def _schedule_key(c: Candidate, epochs: int | None = None) -> tuple:
     return schedule_of(c.cfg, epochs), c.cfg.device
 
 
+def _groups(cands: list[Candidate], key) -> list[list[Candidate]]:
+    """Candidates that train together: those of one schedule, stacked; under ``--finetune-backbone``
+    each alone (the engine stacks one model when the backbone trains with the heads)."""
+    groups: dict[tuple, list[Candidate]] = {}
+    for i, c in enumerate(cands):
+        groups.setdefault(key(c) + ((i,) if c.cfg.finetune_backbone else ()), []).append(c)
+    return list(groups.values())
+
+
+def _own_backbone(context: dict, group: list[Candidate]) -> dict:
+    """The context a group trains in: under ``--finetune-backbone`` with its own copy of the backbone,
+    so that every candidate starts from the same pretrained weights, not from the previous one's."""
+    if not group[0].cfg.finetune_backbone or context.get("extractor") is None:
+        return context
+    return {**context, "extractor": copy.deepcopy(context["extractor"])}
+
+
 def _train(method: str, job: AdaptJob, source, target, cands: list[Candidate], context: dict) -> None:
     from . import METHODS
 
-    groups: dict[tuple, list[Candidate]] = {}
-    for c in cands:
-        groups.setdefault(_schedule_key(c), []).append(c)
-    for group in groups.values():
+    for group in _groups(cands, _schedule_key):
         members = [Member(c.cfg, c.pool) for c in group]
-        outs = METHODS[method](job.system, source, target, members, context=context)
+        outs = METHODS[method](job.system, source, target, members, context=_own_backbone(context, group))
         for c, (system, hist) in zip(group, outs):
             c.system, c.history = system, hist
 
 
 def _step2(job: AdaptJob, source, target, cands: list[Candidate], context: dict) -> None:
-    groups: dict[tuple, list[Candidate]] = {}
-    for c in cands:
-        groups.setdefault(_schedule_key(c, c.cfg.e_f(job.system.channel)), []).append(c)
-    for group in groups.values():
+    for group in _groups(cands, lambda c: _schedule_key(c, c.cfg.e_f(job.system.channel))):
         members = [Member(c.cfg, c.pool) for c in group]
         students, hists = step2([c.system for c in group], source, target, members, job.target_snr, context=context)
         for c, s, h in zip(group, students, hists):

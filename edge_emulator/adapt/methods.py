@@ -156,7 +156,8 @@ def dann(system_cfg, source, target, members, *, context=None):
     over the whole training (p = iteration / total iterations).
     """
     cfg = _check_shared(members)
-    systems = [new_system(system_cfg, mb.cfg, None, source, mb.pool) for mb in members]
+    extractor = (context or {}).get("extractor")  # trained with the heads under --finetune-backbone
+    systems = [new_system(system_cfg, mb.cfg, extractor, source, mb.pool) for mb in members]
     d = system_cfg.num_devices * systems[0].cfg.a_out
     total = cfg.epochs * schedule_of(cfg).steps(min(len(mb.pool) for mb in members), len(target))
     torch.manual_seed(members[0].cfg.seed + 31337)
